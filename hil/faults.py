@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 
@@ -76,6 +77,8 @@ _KINDS: dict[str, tuple[tuple[str, ...], dict]] = {
     "timestamp_jump": (SENSORS, {"offset_ms": ("float", -10000.0, 10000.0, False, False, None)}),
 }
 KINDS = tuple(_KINDS)
+#: read-only view of the kind table for the docs and `kfsitl faults` (hil/scenario_doc.py)
+KIND_SPECS = MappingProxyType(_KINDS)
 #: kinds that add to the value before quantisation/clipping (applied inside the models)
 ADDITIVE = ("spike", "bias_step", "mag_disturbance", "vibration")
 #: kinds that act on finished samples
