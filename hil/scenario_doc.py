@@ -58,8 +58,8 @@ _TOP = {
     "home.lon_deg": ("deg", REQUIRED, "geodetic longitude of home (east positive)"),
     "home.alt_m": ("m", REQUIRED, "height of home above the WGS-84 ellipsoid: the ground level (JSBSim's flat "
                                   "terrain is placed there)"),
-    "initial.alt_agl_m": ("m", "c172x, F450: required; static: 0", "height above home at t = 0"),
-    "initial.speed_kts": ("kt", "c172x: required; F450, static: 0", "true airspeed at t = 0 (the F450 starts in "
+    "initial.alt_agl_m": ("m", "required (c172x, F450); 0 (static)", "height above home at t = 0"),
+    "initial.speed_kts": ("kt", "required (c172x); 0 (F450, static)", "true airspeed at t = 0 (the F450 starts in "
                                                                     "hover, the static plant at rest)"),
     "initial.heading_deg": ("deg", "0", "true heading at t = 0, wings level"),
     "manoeuvre[].t_s": ("s", REQUIRED, "simulated time from which this table's setpoints apply"),
@@ -304,7 +304,7 @@ HEADLINE = (
     ("mag noise", "mag", "noise_gauss", "mG", 1000.0),
     ("hard iron", "mag", "hard_iron_gauss", "mG", 1000.0),
     ("baro rate", "baro", "rate_hz", "Hz", 1.0),
-    ("baro noise", "baro", "noise_m", "m", 1.0),
+    ("baro noise (height)", "baro", "noise_m", "m", 1.0),
     ("baro noise (pressure)", "baro", "noise_pa", "Pa", 1.0),
     ("baro drift", "baro", "drift_rw_m_rts", "m/√s", 1.0),
     ("GNSS rate", "gnss", "rate_hz", "Hz", 1.0),

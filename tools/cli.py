@@ -114,6 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
     sub.add_parser("scenarios", help="list the built-in scenarios, one line each")
+    from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
+
+    add_info_commands(sub)
 
     pr = sub.add_parser("profile", help="time every task and latency stage of a run and check them against budgets",
                         description="Run a scenario (no telemetry socket) and report per-task host timing × target "
@@ -295,6 +298,10 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        from tools.info_cli import run_info
+
+        if (rc := run_info(args)) is not None:
+            return rc
         if args.cmd == "run":
             return cmd_run(args)
         if args.cmd == "scenarios":
