@@ -43,7 +43,7 @@ TABLE_NOTES = {
 
 # key path -> (unit, default when left out, meaning). "required": the validator rejects a scenario without it.
 _TOP = {
-    "name": ("", REQUIRED, "scenario name: the run header; the default out dir is runs/<name>-<filter>-<seed>/"),
+    "name": ("", REQUIRED, "scenario name: the run header; the default out dir is `runs/<name>-<filter>-<seed>/`"),
     "description": ("", '""', "one line shown by `kfsitl scenarios`"),
     "vehicle": ("", REQUIRED, "c172x: JSBSim Cessna 172 with its autopilot and our bank/load-factor holds; "
                               "F450: JSBSim quadcopter flown by our cascaded controller; static: at rest on the "

@@ -4,8 +4,11 @@ Runs the profile's IMU model alone on a static, level truth (no JSBSim; :mod:`hi
 ``H`` simulated hours, computes the overlapping Allan deviation with ``allantools`` and prints, per
 sensor and axis, the measured noise density N (white-noise line at τ = 1 s) and bias instability
 B = σ_min / 0.664 beside the profile's figures. Units are the profile's: gyro °/s/√Hz and °/h,
-accelerometer µg/√Hz and µg. A profile figure of 0 means "off" (the default profile has no bias
-instability: its Allan minimum is then the white-noise/random-walk valley, still printed as B).
+accelerometer µg/√Hz and µg. A profile figure of 0 means the term is off: the profile does not model
+it and the sensor model adds nothing for it. The default profile has no bias instability, so the B
+measured on it is the floor of the white-noise/random-walk valley of the Allan curve (σ²_min =
+2 N K / √3, IEEE Std 952), not a bias instability; the report says so under the table, with the B
+that valley predicts from the profile's N and K (``notes`` in the JSON).
 
 Bad input (unknown profile, non-positive hours, unwritable JSON path) raises :class:`AllanInputError`
 (a ``ValueError``), which the CLI turns into one ``kfsitl: error: ...`` line and exit code 2. (Not the
@@ -48,7 +51,41 @@ def hours_arg(s: str) -> float:
 
 
 def _rel(measured: float, profile: float) -> str:
-    return f"{(measured / profile - 1.0) * 100.0:+6.1f} %" if profile > 0 else "   (off)"
+    return f"{(measured / profile - 1.0) * 100.0:+6.1f} %" if profile > 0 else "     n/a"
+
+
+#: the B-profile cell of a term the profile switches off (explained by a note under the table)
+B_OFF = "off*"
+_B_UNIT = {"gyro": "°/h", "accel": "µg"}
+_K_UNIT = {"gyro": "°/s/√s", "accel": "m/s²/√s"}
+
+
+def valley_b(sensor: str, n: float, k: float) -> float | None:
+    """B read off a white-noise + bias-random-walk Allan curve (no bias instability), in the profile's B unit.
+
+    σ²(τ) = N²/τ + K²τ/3 has its minimum 2 N K / √3 at τ = √3 N / K; B = σ_min / 0.664. ``n`` and ``k`` in
+    the profile's units (gyro °/s/√Hz and °/s/√s, accelerometer µg/√Hz and m/s²/√s). None when K = 0 (white
+    noise only: the curve falls to the longest τ, there is no valley).
+    """
+    from hil.sensors import FLICKER_ADEV, G0
+
+    if k <= 0.0:
+        return None
+    if sensor == "accel":
+        k = k * 1e6 / G0                      # m/s²/√s -> µg/√s
+    sigma_min = math.sqrt(2.0 * n * k / math.sqrt(3.0))
+    return sigma_min / FLICKER_ADEV * (3600.0 if sensor == "gyro" else 1.0)
+
+
+def b_off_note(sensor: str, n: float, k: float) -> str:
+    """What a measured B means when the profile's bias instability is 0 (off: not modelled)."""
+    head = (f"* {sensor} B profile off: this profile does not model bias instability (its B term is 0), so the "
+            f"measured B is not a bias instability: ")
+    b = valley_b(sensor, n, k)
+    if b is None:
+        return head + "with no bias random walk either, it is the Allan curve at the longest τ read (white noise)."
+    return head + (f"it is σ_min/0.664 of the white-noise/random-walk valley; the profile's N and "
+                   f"K = {k:g} {_K_UNIT[sensor]} predict {b:.3g} {_B_UNIT[sensor]}.")
 
 
 def allan_report(profile_name: str, hours: float, seed: int = 1) -> dict:
@@ -66,6 +103,10 @@ def allan_report(profile_name: str, hours: float, seed: int = 1) -> dict:
                         "B_profile": r["B_profile"], "tau_min_s": r["tau_min_s"],
                         "taus_s": [float(t) for t in r["taus_s"]], "adev": [float(a) for a in r["adev"]]}
                        for r in res[sensor]]
+    imu = prof["imu"]
+    out["notes"] = [b_off_note(sensor, imu[f"{sensor}_noise_{nu}"], imu[f"{sensor}_bias_rw_{ku}"])
+                    for sensor, nu, ku in (("gyro", "dps_rthz", "dps_rts"), ("accel", "ug_rthz", "mps2_rts"))
+                    if imu[f"{sensor}_bias_instability_{'dph' if sensor == 'gyro' else 'ug'}"] == 0.0]
     return out
 
 
@@ -76,9 +117,12 @@ def print_report(rep: dict) -> None:
           f"{'B measured':>11s} {'B profile':>10s} {'ΔB':>9s}  τ(σmin)")
     for sensor, nu, bu in (("gyro", "°/s/√Hz", "°/h"), ("accel", "µg/√Hz", "µg")):
         for r in rep[sensor]:
+            b_prof = f"{r['B_profile']:10.4g}" if r["B_profile"] > 0 else f"{B_OFF:>10s}"
             print(f"{sensor:7s} {r['axis']:4s} {r['N']:12.5g} {r['N_profile']:11.5g} {_rel(r['N'], r['N_profile'])}   "
-                  f"{r['B']:11.4g} {r['B_profile']:10.4g} {_rel(r['B'], r['B_profile'])}  {r['tau_min_s']:.1f} s")
+                  f"{r['B']:11.4g} {b_prof} {_rel(r['B'], r['B_profile'])}  {r['tau_min_s']:.1f} s")
         print(f"{'':7s} units: N in {nu}, B in {bu}")
+    for note in rep.get("notes", ()):
+        print(note)
 
 
 def run_allan(profile: str, hours: float, json_path: str | None, seed: int = 1) -> int:
