@@ -25,6 +25,8 @@ from . import scenario as _scenario
 from . import sensors as _sensors
 
 REQUIRED = "required"
+#: (unit, default, meaning) shown for a key the validator accepts but this module does not describe (a test fails)
+_UNDOCUMENTED = ("?", "?", "UNDOCUMENTED: describe it in hil/scenario_doc.py")
 #: levels of ``wind.turbulence`` (checked in hil.scenario.load_scenario; hil.plant.TURBULENCE holds their figures)
 TURBULENCE_LEVELS = ("none", "light", "moderate")
 
@@ -157,7 +159,7 @@ def scenario_keys() -> list[dict]:
     chan = _channel_defaults()
     rows = []
     for path, spec in _walk(_scenario.SCHEMA, ""):
-        unit, default, meaning = _TOP[path]
+        unit, default, meaning = _TOP.get(path, _UNDOCUMENTED)
         if default is None:
             default = _fmt_default(chan[path])
         lo, hi = (spec[1], spec[2]) if isinstance(spec, tuple) else (None, None)
@@ -223,7 +225,7 @@ _FAULT_KEY_NOTES = {
 
 
 def _fault_key_row(key: str, spec) -> dict:
-    unit, meaning = _FAULT_KEY_NOTES[key]
+    unit, meaning = _FAULT_KEY_NOTES.get(key, _UNDOCUMENTED[::2])
     kind = spec[0]
     if kind == "enum":
         return {"key": key, "type": "string", "allowed": list(spec[1]), "default": _fmt_default(spec[2]),
@@ -264,7 +266,7 @@ def fault_kinds() -> list[dict]:
         if kind in ("spike", "bias_step"):
             for sensor in _faults.SENSORS:
                 keys.extend(_value_key_rows(sensor))
-        out.append({"kind": kind, "sensors": list(sensors), "effect": FAULT_KIND_NOTES[kind],
+        out.append({"kind": kind, "sensors": list(sensors), "effect": FAULT_KIND_NOTES.get(kind, _UNDOCUMENTED[2]),
                     "additive": kind in _faults.ADDITIVE, "keys": keys})
     return out
 

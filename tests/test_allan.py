@@ -68,6 +68,35 @@ def test_kfsitl_allan_cli_reports_against_the_profile(tmp_path):
             assert a["N_profile"] == prof[key] and abs(a["N"] / a["N_profile"] - 1.0) < 0.10
             assert len(a["taus_s"]) == len(a["adev"]) > 5 and a["B"] > 0
     assert "gyro" in r.stdout and "B profile" in r.stdout
+    assert "off*" not in r.stdout and "does not model" not in r.stdout and rep["notes"] == []  # B is modelled
+
+
+def test_kfsitl_allan_says_what_an_off_profile_term_means(capsys):
+    """A profile B of 0 beside a measured B says the term is not modelled and what the measured figure is
+    instead: the floor of the white-noise/random-walk valley, with the B it predicts (issue 12 item 7)."""
+    from tools.allan_cli import allan_report, print_report
+
+    rep = allan_report("default", 0.04)
+    print_report(rep)
+    out = capsys.readouterr().out
+    rows = [ln.split() for ln in out.splitlines() if ln.startswith(("gyro ", "accel "))]
+    assert len(rows) == 6
+    for cells in rows:
+        assert cells[7:9] == ["off*", "n/a"], cells      # B profile, ΔB (after N, N profile, ΔN "+x %", B)
+    assert "(off)" not in out
+    notes = [ln for ln in out.splitlines() if ln.startswith("* ")]
+    assert len(notes) == 2 and notes == rep["notes"]
+    cfg = load_profile("default")["imu"]
+    for note, sensor in zip(notes, ("gyro", "accel"), strict=True):
+        assert note.startswith(f"* {sensor} B profile off: this profile does not model bias instability")
+        if sensor == "gyro":
+            n, k, unit = cfg["gyro_noise_dps_rthz"] * DEG, cfg["gyro_bias_rw_dps_rts"] * DEG, 3600 / DEG
+        else:
+            n, k, unit = cfg["accel_noise_ug_rthz"] * 1e-6 * G0, cfg["accel_bias_rw_mps2_rts"], 1e6 / G0
+        floor_b = math.sqrt(2.0 * n * k / math.sqrt(3.0)) / FLICKER_ADEV * unit
+        assert f"predict {floor_b:.3g} " in note, note
+        measured = [a["B"] for a in rep[sensor]]
+        assert sum(measured) / 3 == pytest.approx(floor_b, rel=0.30), (sensor, measured, floor_b)
 
 
 @pytest.mark.parametrize("args, needle", [
