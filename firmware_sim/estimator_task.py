@@ -29,6 +29,8 @@ from estimator.params import IV
 from estimator.snapshot import SNAP, empty_snapshot, euler_sigma_rad, nav_snapshot
 from estimator.ukfm_filter import UkfmFilter
 
+from .data_validator import sensor_validators
+
 FILTERS = {
     "eskf": "22-state ESKF: core 15 + magnetometer hard iron + baro bias + GNSS Gauss-Markov bias",
     "eskf15": "plain 15-state ESKF (attitude, velocity, position, gyro and accel bias)",
@@ -84,6 +86,7 @@ class EstimatorTask:
         self.n_imu_rejected = 0
         self.fusions = 0                      # running count of fusions attempted (any kind)
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
+        self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
         self.numeric = {"checks": 0, "nonfinite_checks": 0, "min_eig_P": float("inf"), "max_q_norm_err": 0.0}
         self._filter_imu = self.filter.imu
         self._aligned = False
@@ -143,6 +146,8 @@ class EstimatorTask:
         return np.asarray(self._gyro_last, float)
 
     def on_mag(self, s) -> None:
+        if not self.sensors["mag"].put(s.t_us, s.m_b_gauss):
+            return                            # a bit-identical repeat: not a new measurement
         self._ver += 1
         if not self.filter.initialised:
             self._mag_last = np.array(s.m_b_gauss, dtype=float)
@@ -163,6 +168,8 @@ class EstimatorTask:
         self._push("mag", s.t_us, s.m_b_gauss, (var, var, var))
 
     def on_baro(self, t_us: int, h_amsl_m: float) -> None:
+        if not self.sensors["baro"].put(t_us, h_amsl_m):
+            return
         self._ver += 1
         if self.attitude_only:
             return
@@ -173,6 +180,8 @@ class EstimatorTask:
         self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (var,))
 
     def on_gnss(self, g) -> None:
+        if not self.sensors["gnss"].put(g.t_us, g.p_ned_m, g.v_ned_mps):
+            return
         self._ver += 1
         f = self.filter
         if self.attitude_only:

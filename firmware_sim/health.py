@@ -32,7 +32,12 @@ NUMERIC_COV_NOT_PD = 1 << 17          # P lost positive definiteness
 NUMERIC_Q_NORM = 1 << 18              # |‖q‖ − 1| too large
 NUMERIC_FLAGS = {"nonfinite_input": NUMERIC_NONFINITE_INPUT, "cov_not_pd": NUMERIC_COV_NOT_PD,
                  "quat_norm": NUMERIC_Q_NORM}
-ALL_FLAGS = {**MAV_FLAGS, **NUMERIC_FLAGS}
+# sensor-input bits (firmware_sim/data_validator.py): a stuck (stale) sensor is not fused; a timed-out one is silent
+SENSOR_STALE = {"mag": 1 << 24, "baro": 1 << 25, "gnss": 1 << 26}
+SENSOR_TIMEOUT = {"mag": 1 << 27, "baro": 1 << 28, "gnss": 1 << 29}
+SENSOR_FLAGS = {**{f"{k}_stale": b for k, b in SENSOR_STALE.items()},
+                **{f"{k}_timeout": b for k, b in SENSOR_TIMEOUT.items()}}
+ALL_FLAGS = {**MAV_FLAGS, **NUMERIC_FLAGS, **SENSOR_FLAGS}
 
 
 def flag_names(bits: int) -> list[str]:
@@ -49,6 +54,7 @@ class Health:
         self.counters = {"numeric_faults": 0, "gnss_glitches": 0}
         self._nonfinite_seen = 0
         self._gnss_rejected_seen = 0
+        self._validators: dict = {}         # the estimator task's input validators (data_validator.py)
 
     def evaluate(self, t_us: int, est) -> int:
         f = est.filter
@@ -82,6 +88,12 @@ class Health:
             bits |= NUMERIC_COV_NOT_PD
         if est.numeric["max_q_norm_err"] > 1e-4:
             bits |= NUMERIC_Q_NORM
+        for name, v in est.sensors.items():
+            if v.stale:
+                bits |= SENSOR_STALE[name]
+            if v.timed_out(t_us):
+                bits |= SENSOR_TIMEOUT[name]
+        self._validators = est.sensors
         if bits != self.flags:
             self.transitions.append((int(t_us), bits))
             self.flags = bits
@@ -89,4 +101,5 @@ class Health:
 
     def report(self) -> dict:
         return {"flags": flag_names(self.flags), "flags_bits": self.flags, "counters": dict(self.counters),
-                "transitions": [{"t_us": t, "flags": flag_names(b)} for t, b in self.transitions]}
+                "transitions": [{"t_us": t, "flags": flag_names(b)} for t, b in self.transitions],
+                "sensors": {name: v.report() for name, v in self._validators.items()}}
