@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from tests.conftest import kfsitl
 
 CRUISE = Path(__file__).resolve().parents[1] / "hil" / "scenarios" / "cruise.toml"
@@ -56,3 +58,79 @@ def test_bad_fault_table_is_a_clear_error(tmp_path):
     r = kfsitl("run", "--scenario", str(sc), "--duration", "2", "--mavlink-out", "none")
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "bad_fault.toml" in r.stderr and "kind" in r.stderr
+
+
+STRAIGHT = """
+name = "{name}"
+description = "c172x straight and level at 100 kt, no manoeuvres"
+vehicle = "c172x"
+duration_s = 20.0
+seed = 1
+convergence_s = 5.0
+
+[home]
+lat_deg = 47.397742
+lon_deg = 8.545594
+alt_m = 488.0
+
+[initial]
+alt_agl_m = 300.0
+speed_kts = 100.0
+heading_deg = 0.0
+"""
+FROZEN_MAG = """
+[[fault]]
+kind = "frozen"
+sensor = "mag"
+t_start_s = 8.0
+t_end_s = 12.0
+"""
+
+
+def _straight_run(tmp_path, name: str, faults: str = ""):
+    sc = tmp_path / f"{name}.toml"
+    sc.write_text(STRAIGHT.format(name=name) + faults)
+    out = tmp_path / name
+    r = kfsitl("run", "--scenario", str(sc), "--out", str(out), "--mavlink-out", "none", "--quiet")
+    assert r.returncode == 0, r.stderr
+    est = np.genfromtxt(out / "estimate.csv", delimiter=",", names=True)
+    tru = np.genfromtxt(out / "truth.csv", delimiter=",", names=True)
+    assert np.array_equal(est["t_us"], tru["t_us"])
+    yaw_err_deg = (est["yaw_deg"] - tru["yaw_deg"] + 180.0) % 360.0 - 180.0
+    return est["t_us"], yaw_err_deg, est["sigma_yaw_deg"], json.loads((out / "report.json").read_text())
+
+
+def test_frozen_magnetometer_is_stale_within_1s_not_fused_and_leaves_yaw_alone(tmp_path):
+    """Issue 12 item 10. A stuck magnetometer repeats one noisy sample (here 10 mG off the live field,
+    a 2σ draw of its 5 mG noise) with fresh reception stamps. Fused 200 times as independent, it was a
+    constant error that the filter explained along straight flight's unobservable directions (yaw vs
+    hard iron, tilt vs accelerometer bias): yaw error −4.8° → −20°, and no innovation failed the gate.
+
+    Bound: straight flight does not observe yaw apart from the hard iron, so the yaw of the no-fault
+    run wanders with the magnetometer noise it fuses (σ_yaw 3.5° → 1.8°). Without the frozen samples
+    the faulted run is another estimate of the same quantity from fewer samples: at every time from
+    the fault's start on, the two may differ by no more than the 1-σ of their difference,
+    √(σ0² + σ1²) from each filter's own covariance (fixed: ≤ 0.87 of it; unfixed: 5.3×, 18°), and
+    the yaw error stays inside the no-fault run's own excursion (5.8°; unfixed: 20.6°).
+    """
+    t, err0, sig0, rep0 = _straight_run(tmp_path, "straight")
+    t1, err1, sig1, rep1 = _straight_run(tmp_path, "frozen_mag", FROZEN_MAG)
+    assert np.array_equal(t, t1)
+    w = t >= 8_000_000
+    assert np.all(np.abs(err1[w] - err0[w]) <= np.hypot(sig0[w], sig1[w]))
+    assert np.max(np.abs(err1[w])) < 6.0
+    # detection: stale within 1 s of the fault's start, cleared by the first live sample after it
+    mag = rep1["health"]["sensors"]["mag"]
+    assert [e["stale"] for e in mag["transitions"]] == [True, False]
+    t_stale, t_fresh = (e["t_us"] for e in mag["transitions"])
+    assert 8_000_000 < t_stale <= 9_000_000 and 12_000_000 <= t_fresh < 12_100_000
+    flags = [(tr["t_us"], "mag_stale" in tr["flags"]) for tr in rep1["health"]["transitions"]]
+    raised = [tt for tt, on in flags if on]
+    assert raised and 8_000_000 < raised[0] <= 9_000_000
+    assert not flags[-1][1]                                     # and lowered after the window
+    # not one frozen sample fused: the 4 s at 50 Hz are exactly the mag fusions missing
+    assert mag["not_fused"] == 200 and mag["stale_events"] == 1
+    assert rep0["fusion"]["mag"]["fused"] - rep1["fusion"]["mag"]["fused"] == 200
+    assert rep0["health"]["sensors"]["mag"]["not_fused"] == 0
+    for sensor in ("baro", "gnss"):
+        assert rep1["health"]["sensors"][sensor]["stale_events"] == 0
