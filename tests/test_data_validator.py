@@ -1,4 +1,4 @@
-"""firmware_sim.data_validator: bit-identical repeats are not fused, a stuck sensor goes stale, a silent one times out."""
+"""firmware_sim.data_validator: bit-identical repeats are not fused, a stuck sensor is stale, a silent one times out."""
 
 from __future__ import annotations
 
