@@ -29,7 +29,8 @@ equal values in the same spirit; this is our own formulation):
   since the newest one (a sensor that stopped), checked by ``timed_out``.
 
 Times are integer µs (sample times, as stamped by the drivers). Values are compared as float64
-bytes, so a repeat means the same bits, and a NaN never matches a finite value.
+bytes, so a repeat means the same bits. A non-finite sample is never a repeat: it goes on to the
+filter, which rejects and counts it (a NaN burst is a numeric fault, not a stuck sensor).
 """
 
 from __future__ import annotations
@@ -73,10 +74,11 @@ class DataValidator:
 
     def put(self, t_us: int, *values) -> bool:
         """Check one sample (scalars and/or arrays); True: fuse it, False: a repeat, do not."""
-        key = b"".join(np.asarray(v, np.float64).tobytes() for v in values)
+        arrays = [np.asarray(v, np.float64) for v in values]
+        key = b"".join(a.tobytes() for a in arrays)
         self.n_samples += 1
         self._t_last_us = t_us
-        if key == self._key:
+        if key == self._key and all(np.isfinite(a).all() for a in arrays):
             self.repeats += 1
             self.n_repeats += 1
             if (not self.stale and self.repeats >= self.min_repeats

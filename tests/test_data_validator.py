@@ -84,7 +84,9 @@ def test_values_are_compared_bit_for_bit():
     assert v.put(0, np.array([0.1, 0.2, 0.3]))
     assert v.put(20_000, np.array([0.1, 0.2, np.nextafter(0.3, 1.0)]))   # one ulp: a new value
     assert v.put(40_000, np.array([0.1, 0.2, math.nan]))
-    assert v.put(60_000, np.array([0.1, 0.2, 0.3]))                     # after a NaN: new
+    assert v.put(60_000, np.array([0.1, 0.2, math.nan]))                # non-finite: for the filter to reject
+    assert v.put(80_000, np.array([0.1, 0.2, 0.3]))                     # after a NaN: new
+    assert v.n_repeats == 0
 
 
 def test_timeout_after_silence_is_flagged_and_counted_once():
