@@ -134,3 +134,57 @@ def test_frozen_magnetometer_is_stale_within_1s_not_fused_and_leaves_yaw_alone(t
     assert rep0["health"]["sensors"]["mag"]["not_fused"] == 0
     for sensor in ("baro", "gnss"):
         assert rep1["health"]["sensors"][sensor]["stale_events"] == 0
+
+
+FROZEN_BARO_GNSS = """
+[[fault]]
+kind = "dropout"
+sensor = "mag"
+t_start_s = 5.0
+t_end_s = 7.0
+
+[[fault]]
+kind = "frozen"
+sensor = "baro"
+t_start_s = 8.0
+t_end_s = 12.0
+
+[[fault]]
+kind = "frozen"
+sensor = "gnss"
+t_start_s = 14.0
+t_end_s = 17.0
+"""
+
+
+def test_frozen_baro_and_gnss_are_stale_within_1s_and_not_fused_and_a_silent_mag_times_out(tmp_path):
+    """The same validator guards the baro and GNSS. A frozen GNSS fix (position held while the aircraft
+    flies on at 51 m/s) used to be fused for its velocity and χ²-rejected for its position, 15
+    "glitches"; now it is stale, not fused, and the horizontal-position flag drops 1 s after the last
+    fresh fix. The baro, a scalar whose float32 pressure repeats by chance now and then, fuses repeats
+    until it is stale (0.5 s), and none after. A magnetometer that stops sending for 2 s times out
+    after 1 s of silence."""
+    _, _, _, rep = _straight_run(tmp_path, "frozen_baro_gnss", FROZEN_BARO_GNSS)
+    assert rep["fusion"]["gnss_pos"]["rejected"] == 0 and rep["health"]["counters"]["gnss_glitches"] == 0
+    sensors = rep["health"]["sensors"]
+    baro, gnss = sensors["baro"], sensors["gnss"]
+    (tb_stale, tb_fresh), (tg_stale, tg_fresh) = ([e["t_us"] for e in s["transitions"]] for s in (baro, gnss))
+    assert [e["stale"] for e in baro["transitions"]] == [e["stale"] for e in gnss["transitions"]] == [True, False]
+    assert 8_000_000 < tb_stale <= 9_000_000 and 12_000_000 <= tb_fresh < 12_100_000
+    assert 14_000_000 < tg_stale <= 15_000_000 and 17_000_000 <= tg_fresh < 17_300_000
+    assert gnss["not_fused"] == 15                                                   # 3 s at 5 Hz
+    assert baro["not_fused"] == (tb_fresh - tb_stale) // 20_000                      # from stale on, at 50 Hz
+    assert sensors["mag"]["stale_events"] == 0 and sensors["mag"]["not_fused"] == 0
+    assert sensors["mag"]["timeouts"] == 1 and baro["timeouts"] == gnss["timeouts"] == 0
+    silent = [t["t_us"] for t in rep["health"]["transitions"] if "mag_timeout" in t["flags"]]
+    assert silent and 6_000_000 <= silent[0] <= 6_100_000        # last sample at 4.98 s, + 1 s, 10 Hz checks
+    back = [t["t_us"] for t in rep["health"]["transitions"]
+            if t["t_us"] > silent[0] and "mag_timeout" not in t["flags"]]
+    assert back and 7_000_000 <= back[0] <= 7_100_000
+    on = {name: [t["t_us"] for t in rep["health"]["transitions"] if name in t["flags"]]
+          for name in ("baro_stale", "gnss_stale")}
+    assert on["baro_stale"][0] <= 9_000_000 and on["gnss_stale"][0] <= 15_000_000
+    assert "baro_stale" not in rep["health"]["flags"] and "gnss_stale" not in rep["health"]["flags"]
+    lost = [t["t_us"] for t in rep["health"]["transitions"] if "pos_horiz_abs" not in t["flags"]
+            and t["t_us"] > 14_000_000]
+    assert lost and lost[0] <= 14_000_000 + 1_500_000      # no fresh fix: horizontal position unaided
