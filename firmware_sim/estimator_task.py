@@ -5,7 +5,9 @@ and output predictor inside); mag, baro and GNSS samples are queued with their s
 whenever the drivers deliver them. Until aligned, samples are collected: tilt comes from the
 mean accelerometer, heading from the latest magnetometer sample, position and velocity from the
 first 3-D GNSS fix, and the filter starts at that fix's sample time. The baro height offset is
-set at alignment so the baro agrees with the GNSS height (PX4 does the same).
+set at alignment so the baro agrees with the GNSS height (PX4 does the same). Every mag, baro and
+GNSS sample first passes its ``data_validator.DataValidator``: a bit-identical repeat (a stuck
+sensor) is not fused, and a sensor stuck for 0.5 s is flagged stale in ``health``.
 
 The attitude-only MEKF aligns from the accelerometer and magnetometer alone. Its tilt reference
 is the accelerometer against the GNSS velocity: every fix goes to ``set_velocity_ned`` with its

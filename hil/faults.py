@@ -14,7 +14,10 @@ Kinds (``sensor`` is one of imu, mag, baro, gnss; implied where the kind names o
 kind           sensor    effect on the samples in the window (extra keys)
 ============== ========= =====================================================================
 dropout        any       the sensor emits nothing
-frozen         any       values repeat the last value emitted before the window (stuck sensor)
+frozen         any       values repeat the last value emitted before the window, at the sensor's
+                         rate with fresh sample times (a stuck sensor: a hung chip whose driver
+                         re-reads unchanged registers, or a DroneCAN node re-publishing its
+                         last reading; MagneticFieldStrength2 carries no timestamp)
 nan_burst      any       values are NaN (imu: ``channel`` = "gyro" | "accel" | "both")
 spike          any       a value is added (imu: ``gyro_dps`` and/or ``accel_mps2``; mag:
                          ``field_gauss``; baro: ``height_m``; gnss: ``pos_ned_m`` and/or
