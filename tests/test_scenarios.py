@@ -33,10 +33,13 @@ def test_fault_scenarios_are_survived_and_counted(tmp_path, name):
         # the horizontal-position flag drops during the outage and returns with the fix
         tr = [(e["t_us"], "pos_horiz_abs" in e["flags"]) for e in rep["health"]["transitions"]]
         lost = [t for t, ok in tr if not ok and t > 20e6]
-        back = [t for t, ok in tr if ok and t > 20e6]
         assert lost and 25e6 < lost[0] < 27.5e6
+        back = [t for t, ok in tr if ok and t > lost[0]]     # (other flags, e.g. gnss_timeout, change too)
         assert back and 45e6 <= back[0] < 47e6
         assert "pos_horiz_abs" in rep["health"]["flags"]
+        # no fix for 20 s: the GNSS input timed out once, 1 s after the last fix, and is back
+        gnss = rep["health"]["sensors"]["gnss"]
+        assert gnss["timeouts"] == 1 and gnss["stale_events"] == 0 and "gnss_timeout" not in rep["health"]["flags"]
     else:
         # every magnetometer sample of the 10 s window at 50 Hz is gated, none outside it
         assert fus["mag"]["rejected"] == 500
