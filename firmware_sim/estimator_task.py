@@ -5,7 +5,9 @@ and output predictor inside); mag, baro and GNSS samples are queued with their s
 whenever the drivers deliver them. Until aligned, samples are collected: tilt comes from the
 mean accelerometer, heading from the latest magnetometer sample, position and velocity from the
 first 3-D GNSS fix, and the filter starts at that fix's sample time. The baro height offset is
-set at alignment so the baro agrees with the GNSS height (PX4 does the same).
+set at alignment so the baro agrees with the GNSS height (PX4 does the same). Every mag, baro and
+GNSS sample first passes its ``data_validator.DataValidator``: a bit-identical repeat (a stuck
+sensor) is not fused, and a sensor stuck for 0.5 s is flagged stale in ``health``.
 
 The attitude-only MEKF aligns from the accelerometer and magnetometer alone. Its tilt reference
 is the accelerometer against the GNSS velocity: every fix goes to ``set_velocity_ned`` with its
@@ -28,6 +30,8 @@ from estimator.mekf import Mekf, MekfConfig
 from estimator.params import IV
 from estimator.snapshot import SNAP, empty_snapshot, euler_sigma_rad, nav_snapshot
 from estimator.ukfm_filter import UkfmFilter
+
+from .data_validator import sensor_validators
 
 FILTERS = {
     "eskf": "22-state ESKF: core 15 + magnetometer hard iron + baro bias + GNSS Gauss-Markov bias",
@@ -84,6 +88,7 @@ class EstimatorTask:
         self.n_imu_rejected = 0
         self.fusions = 0                      # running count of fusions attempted (any kind)
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
+        self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
         self.numeric = {"checks": 0, "nonfinite_checks": 0, "min_eig_P": float("inf"), "max_q_norm_err": 0.0}
         self._filter_imu = self.filter.imu
         self._aligned = False
@@ -143,6 +148,8 @@ class EstimatorTask:
         return np.asarray(self._gyro_last, float)
 
     def on_mag(self, s) -> None:
+        if not self.sensors["mag"].put(s.t_us, s.m_b_gauss):
+            return                            # a bit-identical repeat: not a new measurement
         self._ver += 1
         if not self.filter.initialised:
             self._mag_last = np.array(s.m_b_gauss, dtype=float)
@@ -163,6 +170,8 @@ class EstimatorTask:
         self._push("mag", s.t_us, s.m_b_gauss, (var, var, var))
 
     def on_baro(self, t_us: int, h_amsl_m: float) -> None:
+        if not self.sensors["baro"].put(t_us, h_amsl_m):
+            return
         self._ver += 1
         if self.attitude_only:
             return
@@ -173,6 +182,8 @@ class EstimatorTask:
         self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (var,))
 
     def on_gnss(self, g) -> None:
+        if not self.sensors["gnss"].put(g.t_us, g.p_ned_m, g.v_ned_mps):
+            return
         self._ver += 1
         f = self.filter
         if self.attitude_only:
