@@ -19,6 +19,9 @@ Protocol choices (documented for ground-station authors)
       command: MAV_RESULT_UNSUPPORTED.
     * TIMESYNC: a request (``tc1 == 0``) is answered with ``tc1`` = our sim time in ns and ``ts1`` echoed.
     * MISSION_REQUEST_LIST: MISSION_COUNT 0 (no mission) of the requested mission type.
+    * FILE_TRANSFER_PROTOCOL: answered at once by ``ftp.answer`` (no file system: Nak FileNotFound for
+      ``@PARAM/param.pck`` and every other path), so a station that tries MAVFTP first falls back to the
+      parameter protocol without a timeout.
     * STATUSTEXT events come from health transitions only (alignment, GNSS lost / regained, GNSS glitch,
       numeric faults), so they are deterministic in lockstep.
 
@@ -32,6 +35,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from . import ftp
 from .health import (
     ESTIMATOR_ATTITUDE,
     ESTIMATOR_GPS_GLITCH,
@@ -78,13 +82,13 @@ class Gcs:
         self.stats: dict[str, int] = {
             "handled": 0, "ignored": 0, "not_for_us": 0, "commands": 0, "commands_unsupported": 0,
             "param_values_sent": 0, "param_sets": 0, "param_sets_rejected": 0, "param_unknown": 0,
-            "timesync": 0, "statustext": 0, "gcs_heartbeats": 0, "handler_errors": 0,
+            "timesync": 0, "statustext": 0, "gcs_heartbeats": 0, "handler_errors": 0, "ftp_requests": 0,
         }
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat, "PARAM_REQUEST_LIST": self._on_param_list,
             "PARAM_REQUEST_READ": self._on_param_read, "PARAM_SET": self._on_param_set,
             "COMMAND_LONG": self._on_command, "COMMAND_INT": self._on_command, "TIMESYNC": self._on_timesync,
-            "MISSION_REQUEST_LIST": self._on_mission_list,
+            "MISSION_REQUEST_LIST": self._on_mission_list, "FILE_TRANSFER_PROTOCOL": self._on_ftp,
         }
 
     # ---------------------------------------------------------------- the 50 Hz task
@@ -212,6 +216,14 @@ class Gcs:
         src_sys, src_comp = self._src(msg)
         mission_type = getattr(msg, "mission_type", 0)
         self.out.send(t_us, mavlink2.MAVLink_mission_count_message(src_sys, src_comp, 0, mission_type))
+
+    def _on_ftp(self, msg, t_us: int) -> None:
+        reply = ftp.answer(bytes(msg.payload))
+        if reply is None:
+            return
+        self.stats["ftp_requests"] += 1
+        src_sys, src_comp = self._src(msg)
+        self.out.send(t_us, mavlink2.MAVLink_file_transfer_protocol_message(0, src_sys, src_comp, reply[0]))
 
     # ---------------------------------------------------------------- STATUSTEXT
     def statustext(self, t_us: int, severity: int, text: str) -> None:

@@ -4,7 +4,7 @@ The stream table (message, default rate)::
 
     HEARTBEAT 1 Hz, ATTITUDE 50, ATTITUDE_QUATERNION 50, ODOMETRY 25, LOCAL_POSITION_NED 10,
     GLOBAL_POSITION_INT 10, GPS_RAW_INT 5, VFR_HUD 4, ESTIMATOR_STATUS 2, EKF_STATUS_REPORT 2,
-    SYS_STATUS 1, SYSTEM_TIME 1, HOME_POSITION 1
+    SYS_STATUS 1, SYSTEM_TIME 1, HOME_POSITION 1, EXTENDED_SYS_STATE 1, BATTERY_STATUS 1
 
 Scheduling
     ``tick(t_us)`` runs every 1 ms tick; a stream with period ``P`` µs (a whole number of ticks) and phase
@@ -22,9 +22,23 @@ Payload conventions (no host-time value anywhere: every field is a function of s
     * Positions are NED metres about the home/origin the firmware uses; GLOBAL_POSITION_INT and
       VFR_HUD ``alt`` are heights above the WGS84 ellipsoid (the firmware has no geoid model), as is
       GPS_RAW_INT ``alt`` (also in ``alt_ellipsoid``).
-    * VFR_HUD ``airspeed`` is the ground speed (no airspeed sensor is simulated) and ``throttle`` 0.
-    * SYS_STATUS ``load`` is 0: the scheduler's CPU load is host-measured and stays out of payloads (it is
-      in report.json). Battery fields are "unknown" (voltage UINT16_MAX, current and remaining -1).
+    * VFR_HUD ``airspeed`` is the ground speed (no airspeed sensor is simulated) and ``throttle`` 0: the
+      firmware commands no actuators (the aircraft is flown by the simulator's own autopilot or the bench's
+      controller), so there is no throttle it could report.
+    * SYS_STATUS sensor bitmasks: present = enabled = 3D gyro, accel, mag, absolute pressure, GPS, AHRS and
+      battery (the simulated one); health clears AHRS (not aligned, a numeric fault, attitude flag down), GPS
+      (absolute position not fused recently) and battery (below 15 %). Health also carries the GEOFENCE bit
+      although no fence is present or enabled: health 1 means "no error", and a fence that does not exist has
+      not been breached (ArduPilot's rule; MAVProxy and other stations read a clear health bit as a breach).
+      ``load`` is 0: the scheduler's CPU load is host-measured and stays out of payloads (it is in
+      report.json). Battery voltage, current and remaining come from ``battery.BatteryModel`` (sim time).
+    * GPS_RAW_INT ``eph`` / ``epv`` are the fix's ``h_acc`` / ``v_acc`` in cm. The message defines them as
+      HDOP / VDOP × 100, which PX4 fills from the receiver's DOP; our fix carries no DOP, and accuracy =
+      DOP × σ_UERE, so this is the DOP for a 1 m user-range error (and the value the pre-2018 definition,
+      "in cm", asked for). The exact accuracies are in ``h_acc`` / ``v_acc`` / ``vel_acc`` (mm, mm/s).
+    * EXTENDED_SYS_STATE: ``vtol_state`` UNDEFINED (no VTOL), ``landed_state`` from ``land_detector`` on the
+      estimate (evaluated on a fixed 100 ms sim-time grid, whatever the stream rate).
+    * BATTERY_STATUS: ``battery.BatteryModel`` (a 4S 5 Ah pack drawing 8 A from full at t = 0).
     * SYSTEM_TIME ``time_unix_usec`` is **simulated** UTC: the fixed epoch ``SIM_EPOCH_UNIX_US``
       (2026-07-02T00:00:00Z, the world-model epoch the run uses) plus sim time.
     * ESTIMATOR_STATUS ``flags`` are the MAVLink bits of ``health.Health`` (the numeric-fault bits above
@@ -48,12 +62,14 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from links.mavlink_fast import FrameEncoder
 
+from .battery import BatteryModel
 from .health import (
     ESTIMATOR_ATTITUDE,
     ESTIMATOR_GPS_GLITCH,
     ESTIMATOR_POS_HORIZ_ABS,
     NUMERIC_FLAGS,
 )
+from .land_detector import LandDetector, config_for
 
 TICK_US = 1000
 SIM_EPOCH_UNIX_US = 1_782_950_400_000_000   # 2026-07-02T00:00:00Z
@@ -87,12 +103,17 @@ STREAMS = (
     ("SYS_STATUS", mavlink2.MAVLINK_MSG_ID_SYS_STATUS, 1, 9),
     ("SYSTEM_TIME", mavlink2.MAVLINK_MSG_ID_SYSTEM_TIME, 1, 19),
     ("HOME_POSITION", mavlink2.MAVLINK_MSG_ID_HOME_POSITION, 1, 11),
+    ("EXTENDED_SYS_STATE", mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1, 5),
+    ("BATTERY_STATUS", mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS, 1, 15),
 )
+LAND_PERIOD_US = 100_000        # the land detector's evaluation grid (sim time), independent of stream rates
 STREAM_IDS = {mid: name for name, mid, _, _ in STREAMS}
 
 _SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
-            | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_AHRS)
+            | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_AHRS
+            | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
+_NOT_PRESENT_HEALTHY = mavlink2.MAV_SYS_STATUS_GEOFENCE     # absent, so never failed (see the docstring)
 _NUMERIC_BITS = sum(NUMERIC_FLAGS.values())
 
 
@@ -160,6 +181,11 @@ def _i32(x: float) -> int:
     return int(max(-2**31, min(2**31 - 1, round(x)))) if math.isfinite(x) else 0
 
 
+def _cm_u16(x_m: float) -> int:
+    """A length in cm for a uint16 field (UINT16_MAX when unknown, UINT16_MAX - 1 at most)."""
+    return int(min(_U16 - 1, round(x_m * 100.0))) if math.isfinite(x_m) and x_m >= 0 else _U16
+
+
 def _cdeg(yaw_rad: float) -> int:
     """Heading in centidegrees 0..35999 (UINT16_MAX when unknown)."""
     if not math.isfinite(yaw_rad):
@@ -196,7 +222,11 @@ class TelemetryTask:
             "GPS_RAW_INT": self._gps_raw, "VFR_HUD": self._vfr_hud, "ESTIMATOR_STATUS": self._estimator_status,
             "EKF_STATUS_REPORT": self._ekf_status, "SYS_STATUS": self._sys_status,
             "SYSTEM_TIME": self._system_time, "HOME_POSITION": self._home_position,
+            "EXTENDED_SYS_STATE": self._extended_sys_state, "BATTERY_STATUS": self._battery_status,
         }
+        self.battery = BatteryModel()
+        self.land = LandDetector(config_for(mav_type if mav_type is not None else mav.mav_type))
+        self._land_due = LAND_PERIOD_US
         self.default_period_us = {name: int(round(1e6 / hz)) for name, _, hz, _ in STREAMS}
         self.period_us = dict(self.default_period_us)   # 0: stream off
         self.phase_us = {name: ms * TICK_US for name, _, _, ms in STREAMS}
@@ -245,7 +275,7 @@ class TelemetryTask:
 
     def _reschedule(self) -> None:
         due = [self._due[n] for n, p in self.period_us.items() if p]
-        self._next = min(due) if due else 2**62
+        self._next = min(due + [self._land_due])
 
     # ---------------------------------------------------------------- the 1 kHz task
     def tick(self, t_us: int) -> None:
@@ -256,9 +286,13 @@ class TelemetryTask:
             for name, period in self.period_us.items():
                 if period:
                     self._due[name] = self._next_due(name, t_us - 1)
+            self._land_due = ((t_us - 1) // LAND_PERIOD_US + 1) * LAND_PERIOD_US
             self._reschedule()
             if t_us < self._next:
                 return
+        if t_us >= self._land_due:
+            self._land_due = (t_us // LAND_PERIOD_US + 1) * LAND_PERIOD_US
+            self._update_land(t_us)
         mav = self.mav
         mav.begin_batch()           # the frames of one tick leave in one UDP datagram
         try:
@@ -290,6 +324,14 @@ class TelemetryTask:
         """ATTITUDE and ATTITUDE_QUATERNION now, if aligned (outside the table)."""
         if self._attitude(t_us):
             self._attitude_quaternion(t_us)
+
+    def _update_land(self, t_us: int) -> None:
+        """One land-detector evaluation on the estimate (nothing from the plant)."""
+        if self._has_position():
+            self._snap(t_us)
+            self.land.update(t_us, True, self._v, self._p)
+        else:       # not aligned, or an attitude-only filter: no velocity or height to judge
+            self.land.update(t_us, False)
 
     def on_gnss_fix(self, fix) -> None:
         """Remember the newest GNSS fix the firmware received (for GPS_RAW_INT)."""
@@ -407,7 +449,8 @@ class TelemetryTask:
         cog = _cdeg(math.atan2(ve, vn)) if speed > 0.1 else _U16   # course undefined when standing still
         msg = mavlink2.MAVLink_gps_raw_int_message(
             int(fix.t_us), int(fix.fix_type), _i32(fix.lat_deg * 1e7), _i32(fix.lon_deg * 1e7),
-            _i32(fix.alt_m * 1000.0), _U16, _U16, min(_U16 - 1, int(round(speed * 100.0))), cog,
+            _i32(fix.alt_m * 1000.0), _cm_u16(fix.h_acc_m), _cm_u16(fix.v_acc_m),
+            min(_U16 - 1, int(round(speed * 100.0))), cog,
             min(254, int(fix.num_sats)), _i32(fix.alt_m * 1000.0),
             int(min(2**32 - 1, round(fix.h_acc_m * 1000.0))), int(min(2**32 - 1, round(fix.v_acc_m * 1000.0))),
             int(min(2**32 - 1, round(fix.s_acc_mps * 1000.0))), 0, 0)
@@ -456,14 +499,27 @@ class TelemetryTask:
             health &= ~mavlink2.MAV_SYS_STATUS_AHRS
         if not flags & ESTIMATOR_POS_HORIZ_ABS and not self.est.attitude_only:
             health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
-        msg = mavlink2.MAVLink_sys_status_message(_SENSORS, _SENSORS, health, 0, _U16, -1, -1, 0, 0, 0, 0, 0, 0,
-                                                  0, 0, 0)
+        bat = self.battery.state(t_us)
+        if bat["remaining"] <= 0.15:
+            health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY
+        msg = mavlink2.MAVLink_sys_status_message(
+            _SENSORS, _SENSORS, health | _NOT_PRESENT_HEALTHY, 0, int(round(bat["voltage_v"] * 1000.0)),
+            int(round(bat["current_a"] * 100.0)), int(round(bat["remaining"] * 100.0)), 0, 0, 0, 0, 0, 0)
         self.mav.send(t_us, msg)
         return True
 
     def _system_time(self, t_us: int) -> bool:
         msg = mavlink2.MAVLink_system_time_message(SIM_EPOCH_UNIX_US + t_us, (t_us // 1000) & 0xFFFFFFFF)
         self.mav.send(t_us, msg)
+        return True
+
+    def _extended_sys_state(self, t_us: int) -> bool:
+        msg = mavlink2.MAVLink_extended_sys_state_message(mavlink2.MAV_VTOL_STATE_UNDEFINED, self.land.state)
+        self.mav.send(t_us, msg)
+        return True
+
+    def _battery_status(self, t_us: int) -> bool:
+        self.mav.send(t_us, self.battery.battery_status(t_us))
         return True
 
     def _home_position(self, t_us: int) -> bool:

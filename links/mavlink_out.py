@@ -21,7 +21,12 @@ Conventions (DESIGN.md section 2)
       ATTITUDE roll/pitch/yaw are ZYX Euler angles in rad (MAVLink wants yaw in [-pi, pi]; wrapping is
       the caller's job: this module sends what it is given). Floats travel as float32.
     * HEARTBEAT: ``MAV_AUTOPILOT_GENERIC``, the vehicle's real ``MAV_TYPE`` (fixed wing by default),
-      ``MAV_STATE_ACTIVE``, base/custom mode 0 (not armed, no custom modes).
+      ``MAV_STATE_ACTIVE``, ``base_mode`` = ``MAV_MODE_FLAG_CUSTOM_MODE_ENABLED`` only and ``custom_mode`` 0
+      (``HEARTBEAT_BASE_MODE`` / ``HEARTBEAT_CUSTOM_MODE``). The firmware has one mode: it estimates and
+      commands no actuators, so no armed, stabilise, guided or auto flag applies. With a custom mode,
+      pymavlink and MAVProxy name it from ArduPilot's table for the ``MAV_TYPE``: custom mode 0 reads
+      "MANUAL" for a fixed wing (the aircraft is flown from outside the firmware, as in ArduPlane's MANUAL)
+      and "STABILIZE" for a multirotor; without the flag they print ``Mode(0x00000000)``.
     * "Nothing listening there is fine": any ``OSError`` from ``sendto`` (ICMP port unreachable surfacing
       as ``ConnectionRefusedError``, a full send buffer as ``BlockingIOError``, no route, ...) is counted
       in ``stats["send_errors"]`` (the last one kept in ``last_send_error``) and never raised. A float
@@ -78,6 +83,8 @@ __all__ = [
     "MAV_TYPE_FIXED_WING",
     "MAV_TYPE_QUADROTOR",
     "DEFAULT_URL",
+    "HEARTBEAT_BASE_MODE",
+    "HEARTBEAT_CUSTOM_MODE",
     "MavlinkKeyError",
     "MavlinkUrlError",
     "MavlinkOut",
@@ -89,6 +96,8 @@ __all__ = [
 MAV_TYPE_FIXED_WING: int = mavlink2.MAV_TYPE_FIXED_WING  # 1
 MAV_TYPE_QUADROTOR: int = mavlink2.MAV_TYPE_QUADROTOR  # 2
 DEFAULT_URL = "udpout:127.0.0.1:14550"  # QGroundControl listens here
+HEARTBEAT_BASE_MODE: int = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED   # not armed: no actuator is commanded
+HEARTBEAT_CUSTOM_MODE: int = 0                                            # the one mode: estimate only
 
 _SCHEME = "udpout:"
 _EXPECTED = "expected udpout:HOST:PORT"
@@ -297,8 +306,9 @@ class MavlinkOut:
 
     # ------------------------------------------------------------------ messages
     def heartbeat(self, t_us: int) -> None:
-        """HEARTBEAT: MAV_AUTOPILOT_GENERIC, the configured MAV_TYPE, MAV_STATE_ACTIVE."""
-        msg = _Heartbeat(self.mav_type, mavlink2.MAV_AUTOPILOT_GENERIC, 0, 0, mavlink2.MAV_STATE_ACTIVE, 3)
+        """HEARTBEAT: MAV_AUTOPILOT_GENERIC, the configured MAV_TYPE, the one custom mode, MAV_STATE_ACTIVE."""
+        msg = _Heartbeat(self.mav_type, mavlink2.MAV_AUTOPILOT_GENERIC, HEARTBEAT_BASE_MODE, HEARTBEAT_CUSTOM_MODE,
+                         mavlink2.MAV_STATE_ACTIVE, 3)
         self._emit(t_us, msg)
 
     def attitude(self, t_us: int, roll_rad, pitch_rad, yaw_rad, p_rps, q_rps, r_rps) -> None:
