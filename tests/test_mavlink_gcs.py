@@ -352,7 +352,7 @@ def lockstep_run(tmp_path_factory):
 
 RATES = {"HEARTBEAT": 1, "ATTITUDE": 50, "ATTITUDE_QUATERNION": 50, "ODOMETRY": 25, "LOCAL_POSITION_NED": 10,
          "GLOBAL_POSITION_INT": 10, "GPS_RAW_INT": 5, "VFR_HUD": 4, "ESTIMATOR_STATUS": 2, "EKF_STATUS_REPORT": 2,
-         "SYS_STATUS": 1, "SYSTEM_TIME": 1, "HOME_POSITION": 1}
+         "SYS_STATUS": 1, "SYSTEM_TIME": 1, "HOME_POSITION": 1, "EXTENDED_SYS_STATE": 1, "BATTERY_STATUS": 1}
 
 
 def test_stream_table_rates_and_payloads(lockstep_run, isolated_mavutil):
@@ -368,7 +368,7 @@ def test_stream_table_rates_and_payloads(lockstep_run, isolated_mavutil):
         assert len(stamps) >= 2 and np.all(gaps == 1_000_000 // hz), name   # every period, on its grid
         assert rep["telemetry"]["streams_sent"][name] == len(stamps)
         if name not in ("HEARTBEAT", "SYS_STATUS", "SYSTEM_TIME", "ESTIMATOR_STATUS", "EKF_STATUS_REPORT",
-                        "GPS_RAW_INT"):
+                        "GPS_RAW_INT", "EXTENDED_SYS_STATE", "BATTERY_STATUS"):
             assert stamps[0] >= t_align - 20_000, name                # estimate streams wait for alignment
     rows = estimate_rows(lockstep_run / "estimate.csv")
     # ATTITUDE vs estimate.csv at the same tick
@@ -610,3 +610,125 @@ def test_every_one_and_two_bit_flip_of_an_inbound_frame_is_rejected():
     s = inp.stats
     assert s["accepted"] == 1 and s["bad_crc"] + s["malformed"] + s["unknown"] >= len(variants)
     out.close()
+
+
+# ------------------------------------------------------------------------ what ground stations check (issue 12 item 8)
+
+def _by_type(msgs) -> dict[str, list]:
+    by: dict[str, list] = {}
+    for m in msgs:
+        by.setdefault(m.get_type(), []).append(m)
+    return by
+
+
+def test_sys_status_has_no_fence_and_consistent_sensor_bits(lockstep_run, isolated_mavutil):
+    """MAVProxy says "fence breach" when the GEOFENCE health bit is clear: absent means not failed, so set."""
+    from firmware_sim.battery import BatteryModel
+
+    by = _by_type(read_tlog(lockstep_run / "telemetry.tlog"))
+    ours = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+            | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+            | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_AHRS
+            | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
+    fence = mavlink2.MAV_SYS_STATUS_GEOFENCE
+    model = BatteryModel()
+    for m in by["SYS_STATUS"]:
+        assert m.onboard_control_sensors_present == ours and m.onboard_control_sensors_enabled == ours
+        assert m.onboard_control_sensors_health & fence              # MAVProxy's fence module: healthy
+        assert m.onboard_control_sensors_health & ~(ours | fence) == 0
+        st = model.state(round(m._timestamp * 1e6))
+        assert (m.voltage_battery, m.current_battery, m.battery_remaining) == (
+            round(st["voltage_v"] * 1000), round(st["current_a"] * 100), round(st["remaining"] * 100))
+    last = by["SYS_STATUS"][-1].onboard_control_sensors_health
+    assert last & mavlink2.MAV_SYS_STATUS_AHRS and last & mavlink2.MAV_SYS_STATUS_SENSOR_GPS   # aligned, fused
+    assert not by["SYS_STATUS"][0].onboard_control_sensors_health & mavlink2.MAV_SYS_STATUS_AHRS  # before alignment
+
+
+def test_heartbeat_mode_reads_as_a_named_mode(lockstep_run, isolated_mavutil):
+    hbs = _by_type(read_tlog(lockstep_run / "telemetry.tlog"))["HEARTBEAT"]
+    for m in hbs:
+        assert m.base_mode == mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED and m.custom_mode == 0
+        assert not m.base_mode & mavlink2.MAV_MODE_FLAG_SAFETY_ARMED          # no actuator is commanded
+        assert mavutil.mode_string_v10(m) == "MANUAL"                         # what MAVProxy prints (fixed wing)
+
+
+def test_gps_raw_int_accuracies_come_from_the_fix(lockstep_run, isolated_mavutil):
+    by = _by_type(read_tlog(lockstep_run / "telemetry.tlog"))
+    for m in by["GPS_RAW_INT"]:
+        assert m.eph != 65535 and m.epv != 65535
+        assert m.h_acc > 0 and m.v_acc > 0 and m.vel_acc > 0
+        assert m.eph == round(m.h_acc / 10) and m.epv == round(m.v_acc / 10)     # cm from mm
+    # VFR_HUD throttle stays 0: the firmware commands no actuators (documented)
+    assert {m.throttle for m in by["VFR_HUD"]} == {0}
+
+
+def test_extended_sys_state_and_battery_status_streams(lockstep_run, isolated_mavutil):
+    from firmware_sim.battery import BatteryModel
+
+    by = _by_type(read_tlog(lockstep_run / "telemetry.tlog"))
+    t_align = min(round(m._timestamp * 1e6) for m in by["ATTITUDE"])
+    states = [(round(m._timestamp * 1e6), m.landed_state, m.vtol_state) for m in by["EXTENDED_SYS_STATE"]]
+    assert states and all(v == mavlink2.MAV_VTOL_STATE_UNDEFINED for _, _, v in states)
+    for t, landed, _ in states:      # cruise at 300 m AGL and 100 kt: in the air once there is an estimate
+        want = mavlink2.MAV_LANDED_STATE_UNDEFINED if t < t_align else mavlink2.MAV_LANDED_STATE_IN_AIR
+        assert landed == want, (t, landed)
+    assert states[-1][1] == mavlink2.MAV_LANDED_STATE_IN_AIR
+    model = BatteryModel()
+    for m in by["BATTERY_STATUS"]:
+        want = model.battery_status(round(m._timestamp * 1e6))
+        assert m.to_dict() == {**want.to_dict(), "voltages": list(want.voltages),
+                               "voltages_ext": list(want.voltages_ext)}
+        assert m.battery_remaining == 100 and m.current_battery == 800 and m.voltages[4] == 65535
+
+
+@pytest.mark.timeout(120)
+def test_static_vehicle_reads_on_ground(tmp_path, isolated_mavutil):
+    out = tmp_path / "static"
+    r = kfsitl("run", "--scenario", "static", "--duration", "4", "--out", str(out), "--mavlink-out", "none",
+               "--zenoh", "none", "--quiet")
+    assert r.returncode == 0, r.stderr
+    by = _by_type(read_tlog(out / "telemetry.tlog"))
+    assert by["EXTENDED_SYS_STATE"][-1].landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
+
+
+def _ftp(seq: int, session: int, opcode: int, data: bytes = b"", offset: int = 0):
+    hdr = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, offset) + data
+    return mavlink2.MAVLink_file_transfer_protocol_message(0, 1, 1, list(hdr.ljust(251, b"\0")))
+
+
+def test_ftp_requests_get_an_immediate_nak(tmp_path, isolated_mavutil):
+    """MAVProxy's param download opens @PARAM/param.pck by MAVFTP; a Nak makes it fall back at once."""
+    w = _Wire(tmp_path)
+    w.send(_ftp(7, 3, 4, b"@PARAM/param.pck\0"))        # OpenFileRO
+    w.send(_ftp(8, 3, 3, b"/\0"))                       # ListDirectory
+    w.send(_ftp(9, 3, 15, offset=239))                  # BurstReadFile: no session
+    w.send(_ftp(10, 3, 6, b"x\0"))                      # CreateFile: not supported
+    w.send(_ftp(11, 3, 2))                              # ResetSessions: Ack
+    w.send(_ftp(12, 3, 129, b"\x0a"))                   # a Nak (a reply): not answered
+    w.send(_ftp(13, 3, 50))                             # unknown opcode
+    replies = [m for m in w.replies() if m.get_type() == "FILE_TRANSFER_PROTOCOL"]
+    got = []
+    for m in replies:
+        assert (m.target_system, m.target_component, len(m.payload)) == (255, 190, 251)
+        seq, session, opcode, size, req, _burst, _pad, offset = struct.unpack("<HBBBBBBI", bytes(m.payload[:12]))
+        got.append((seq, session, opcode, req, size, bytes(m.payload[12:12 + size]), offset))
+    assert got == [(8, 3, 129, 4, 1, b"\x0a", 0), (9, 3, 129, 3, 1, b"\x0a", 0), (10, 3, 129, 15, 1, b"\x04", 239),
+                   (11, 3, 129, 6, 1, b"\x07", 0), (12, 3, 128, 2, 0, b"", 0), (14, 3, 129, 50, 1, b"\x07", 0)]
+    assert w.gcs.stats["ftp_requests"] == 6 and w.gcs.stats["handler_errors"] == 0
+
+
+def test_request_message_245_is_answered(tmp_path, isolated_mavutil):
+    from estimator.eskf import EskfConfig
+    from firmware_sim.estimator_task import EstimatorTask
+    from firmware_sim.telemetry import TelemetryTask
+
+    w = _Wire(tmp_path)
+    w.gcs.tele = TelemetryTask(EstimatorTask("eskf", np.float64, EskfConfig()), w.out)   # not aligned yet
+    for mid in (mavlink2.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, mavlink2.MAVLINK_MSG_ID_BATTERY_STATUS):
+        w.send(mavlink2.MAVLink_command_long_message(1, 1, 512, 0, mid, 0, 0, 0, 0, 0, 0), t_us=0)
+    got = w.replies()
+    assert [(m.command, m.result) for m in got if m.get_type() == "COMMAND_ACK"] == [
+        (512, mavlink2.MAV_RESULT_ACCEPTED)] * 2
+    ess = [m for m in got if m.get_type() == "EXTENDED_SYS_STATE"]
+    assert [m.landed_state for m in ess] == [mavlink2.MAV_LANDED_STATE_UNDEFINED]     # no estimate yet
+    assert [m.get_type() for m in got].count("BATTERY_STATUS") == 1
