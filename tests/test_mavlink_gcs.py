@@ -623,19 +623,21 @@ def _by_type(msgs) -> dict[str, list]:
 
 def test_sys_status_has_no_fence_and_consistent_sensor_bits(lockstep_run, isolated_mavutil):
     """MAVProxy says "fence breach" when the GEOFENCE health bit is clear: absent means not failed, so set."""
-    from firmware_sim.battery import BatteryModel
-
     by = _by_type(read_tlog(lockstep_run / "telemetry.tlog"))
     ours = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL
             | mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG | mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
             | mavlink2.MAV_SYS_STATUS_SENSOR_GPS | mavlink2.MAV_SYS_STATUS_AHRS
             | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
     fence = mavlink2.MAV_SYS_STATUS_GEOFENCE
+    for m in by["SYS_STATUS"]:
+        assert m.onboard_control_sensors_health & fence              # MAVProxy's fence module: no breach
+        assert not (m.onboard_control_sensors_present | m.onboard_control_sensors_enabled) & fence
+        assert m.onboard_control_sensors_present == ours and m.onboard_control_sensors_enabled == ours
+        assert m.onboard_control_sensors_health & ~(ours | fence) == 0
+    from firmware_sim.battery import BatteryModel
+
     model = BatteryModel()
     for m in by["SYS_STATUS"]:
-        assert m.onboard_control_sensors_present == ours and m.onboard_control_sensors_enabled == ours
-        assert m.onboard_control_sensors_health & fence              # MAVProxy's fence module: healthy
-        assert m.onboard_control_sensors_health & ~(ours | fence) == 0
         st = model.state(round(m._timestamp * 1e6))
         assert (m.voltage_battery, m.current_battery, m.battery_remaining) == (
             round(st["voltage_v"] * 1000), round(st["current_a"] * 100), round(st["remaining"] * 100))
