@@ -87,7 +87,7 @@ _VEL_COV_UNKNOWN = (float("nan"),) + (0.0,) * 20      # ODOMETRY: velocity covar
 # (name, MAVLink message id, default rate in Hz, phase in ms); the order is the send order within a tick.
 # The state streams (attitude, odometry, positions) share the 20 ms grid's ticks: they read one snapshot of
 # the estimate and leave in one UDP datagram (MavlinkOut.begin_batch). The slow streams are spread over other
-# ticks so that no tick carries all thirteen. The estimate-derived streams sit on the 10 ms grid of
+# ticks so that no tick carries all fifteen. The estimate-derived streams sit on the 10 ms grid of
 # estimate.csv, so each can be checked against its row.
 STREAMS = (
     ("HEARTBEAT", mavlink2.MAVLINK_MSG_ID_HEARTBEAT, 1, 0),

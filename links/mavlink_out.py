@@ -52,7 +52,7 @@ Imports
 Cost (2 vCPU Xeon, shared and noisy): ~8-10 µs per message for pymavlink's encode (1.5 µs message
 object + ~6 µs ``pack`` with fastcrc), ~3-4 µs for a loopback ``sendto``, ~1 µs for the buffered tlog
 write: ~12-15 µs per message in all (signing adds one SHA-256 of the frame, a few µs). The default
-stream table (firmware_sim/telemetry.py) is ~161 messages per simulated second, ~2.5 ms of encoding
+stream table (firmware_sim/telemetry.py) is ~163 messages per simulated second, ~2.5 ms of encoding
 and sending; with the estimate reads and conversions, the telemetry task measured ~11 ms of CPU per
 simulated second on this shared host (~7 ms for the former three-message table).
 """
