@@ -9,10 +9,11 @@ ARGS   ?=
 
 setup: $(STAMP)
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml Makefile
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet --no-deps 'MAVProxy~=1.8.75'   # headless peer for tests; see pyproject.toml
 	@touch $(STAMP)
 
 run: $(STAMP)
