@@ -57,25 +57,42 @@ class _Parser(argparse.ArgumentParser):
                               f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from firmware_sim.estimator_task import FILTERS
+BENCH_TARGETS = {
+    "kernels": ("our compiled filter kernels against FilterPy, a NumPy ESKF and ahrs",
+                "Time the compiled kernels (ESKF predict and update, InEKF, MEKF; after warm-up) against FilterPy, "
+                "a straightforward NumPy ESKF-15 and the ahrs package, in one process: µs per step, median of "
+                "several repeats, one call from Python per step on both sides (as the 1 kHz scheduler calls a "
+                "kernel), batched figures too, and the ratios."),
+    "links": ("our DroneCAN, MAVLink and zenoh codecs against their reference libraries",
+              "Time one encode + one decode per message (µs, median of repeats): DroneCAN RawIMU, "
+              "MagneticFieldStrength2, StaticPressure and Fix2 against the dronecan package; MAVLink HIL_SENSOR "
+              "and ATTITUDE against raw pymavlink; the zenoh STATE payload against a bare struct pack/unpack. "
+              "Also the bytes on the wire per message. Same JSON shape as `bench kernels`."),
+    "sim": ("the plant and all sensor models per 1 kHz tick against bare JSBSim",
+            "Time, in µs of CPU time per simulated 1 ms tick, the plant (c172x in the run's 1000-tick blocks) "
+            "alone and with the IMU, magnetometer, baro and GNSS models of the default profile, and the F450 "
+            "with its controller, against JSBSim's bare FGFDMExec.run(). Same JSON shape as `bench kernels`."),
+    "sitl": ("the real-time factor of whole SITL runs, with a per-layer breakdown",
+             "Run the default scenario as `kfsitl run` does, with the CLI's defaults (default link mapping, and "
+             "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
+             "loop's host time (60 s runs; 10 s with --quick)."),
+}
 
-    p = _Parser(prog="kfsitl", description="SITL test bench for flight estimators "
-                                "(JSBSim plant → sensors → links → firmware scheduler → Numba filters).")
-    sub = p.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
 
+def _add_run(sub, filters: dict) -> None:
     r = sub.add_parser("run", help="run one SITL scenario and write report.json, CSVs and a tlog",
                        description="Run one SITL scenario in lockstep (or --realtime) and print a summary.")
     r.add_argument("--scenario", default="cruise", metavar="NAME|FILE",
                    help="built-in scenario name (see `kfsitl scenarios`) or a .toml file (default: cruise)")
-    r.add_argument("--filter", default="eskf", choices=sorted(FILTERS),
-                   help="estimator: " + "; ".join(f"{k} = {v}" for k, v in FILTERS.items()) + " (default: eskf)")
+    r.add_argument("--filter", default="eskf", choices=sorted(filters),
+                   help="estimator: " + "; ".join(f"{k} = {v}" for k, v in filters.items()) + " (default: eskf)")
     r.add_argument("--duration", type=_positive_float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's own duration)")
-    r.add_argument("--seed", type=_seed, default=1, metavar="N", help="random seed for all noise streams (default: 1)")
+    r.add_argument("--seed", type=_seed, default=None, metavar="N",
+                   help="random seed for all noise streams (default: the scenario's seed, else 1)")
     r.add_argument("--out", default=None, metavar="DIR",
-                   help="output directory (default: runs/<scenario>-<filter>-<seed>/)")
+                   help="output directory (default: runs/<scenario>-<filter>-<seed>/); the files an earlier run "
+                        "wrote there are removed first, other files are left alone")
     r.add_argument("--dtype", default="float64", choices=["float32", "float64"],
                    help="floating-point type of the filter kernels (default: float64)")
     r.add_argument("--realtime", action="store_true",
@@ -113,8 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: auto)")
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
-    sub.add_parser("scenarios", help="list the built-in scenarios, one line each")
 
+def _add_profile(sub, filters: dict) -> None:
     pr = sub.add_parser("profile", help="time every task and latency stage of a run and check them against budgets",
                         description="Run a scenario (no telemetry socket) and report per-task host timing × target "
                                     "scale and end-to-end latency by stage. Exit 1 when a budget is broken.")
@@ -125,11 +142,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="emulated target: charge host time × K against budgets and the 1 ms frame (default: 1)")
     pr.add_argument("--out", default=None, metavar="DIR",
                     help="output directory (default: runs/profile-<scenario>-<filter>-<seed>/)")
-    pr.add_argument("--duration", type=_positive_float, default=60.0, metavar="S",
-                    help="simulated seconds (default: 60)")
-    pr.add_argument("--filter", default="eskf", choices=sorted(FILTERS), help="estimator (default: eskf)")
-    pr.add_argument("--seed", type=_seed, default=1, metavar="N", help="random seed (default: 1)")
+    pr.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                    help="simulated seconds (default: the scenario's own duration)")
+    pr.add_argument("--filter", default="eskf", choices=sorted(filters), help="estimator (default: eskf)")
+    pr.add_argument("--seed", type=_seed, default=None, metavar="N",
+                    help="random seed (default: the scenario's seed, else 1)")
 
+
+def _add_allan(sub) -> None:
     al = sub.add_parser("allan", help="Allan deviation of a sensor profile's IMU on a static truth (no JSBSim)",
                         description="Run the IMU model alone on a static truth, compute the Allan deviation with "
                                     "allantools and print noise density and bias instability vs the profile.")
@@ -141,11 +161,62 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--seed", type=_seed, default=1, metavar="N", help="random seed (default: 1)")
     al.add_argument("--json", default=None, metavar="FILE", help="also write the figures and curves as JSON")
 
+
+def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks against peer baselines, in one process",
-                       description="Time compiled kernels (after warm-up) against FilterPy, NumPy and ahrs baselines.")
-    b.add_argument("what", choices=["kernels", "links", "sim", "sitl"], help="what to benchmark")
-    b.add_argument("--json", default=None, metavar="FILE", help="also write the cases as JSON")
-    b.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+                       description="Benchmarks against peer baselines, in one process: "
+                                   + "; ".join(f"{k}: {h}" for k, (h, _) in BENCH_TARGETS.items())
+                                   + ". See `kfsitl bench TARGET --help`.")
+    targets = b.add_subparsers(dest="what", metavar="TARGET", parser_class=_Parser)
+    targets.required = True
+    for name, (short, long) in BENCH_TARGETS.items():
+        t = targets.add_parser(name, help=short, description=long)
+        t.add_argument("--json", default=None, metavar="FILE", help="also write the cases as JSON")
+        t.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+
+
+def _version() -> str:
+    """``kfsitl X.Y.Z`` from the package metadata, with the git commit when this is a checkout."""
+    import subprocess
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("kfsitl")
+    except PackageNotFoundError:
+        v = "unknown (not installed)"
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=10"],
+                                capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"kfsitl {v}" + (f" (git {commit})" if commit else "")
+
+
+class _VersionAction(argparse.Action):
+    """--version, computed only when asked (it runs git)."""
+
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(_version())
+        parser.exit(0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from firmware_sim.estimator_task import FILTERS
+
+    p = _Parser(prog="kfsitl", description="SITL test bench for flight estimators "
+                                "(JSBSim plant → sensors → links → firmware scheduler → Numba filters).")
+    p.add_argument("--version", action=_VersionAction, help="print the version (and git commit) and exit")
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    _add_run(sub, FILTERS)
+    sub.add_parser("scenarios", help="list the built-in scenarios, one line each")
+    _add_profile(sub, FILTERS)
+    _add_allan(sub)
+    _add_bench(sub)
     return p
 
 
