@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import os
 import pickle
+import signal
 import subprocess
 import sys
 import time
@@ -186,5 +187,8 @@ def open_plant(sc: dict, dt_us: int, seed: int, block_sizes: list[int], mode: st
 
 
 if __name__ == "__main__":
+    # a terminal's Ctrl-C reaches the whole process group: the run ends its loop and closes (kills)
+    # this worker itself, and a worker dying under it mid-block would turn that into a crash
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with os.fdopen(int(sys.argv[1]), "wb", buffering=1 << 20) as _out:
         _worker_main(sys.stdin.buffer, _out)

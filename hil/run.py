@@ -85,6 +85,7 @@ class RunConfig:
     zenoh_vehicle: str = "sitl1"           # key expressions kfsitl/<vehicle>/...
     zenoh_fallback: bool = False           # listen endpoint in use: fall back to a free port (CLI default)
     plant: str = "auto"                    # plant in a worker process | inline | auto (process with ≥ 2 CPUs)
+    stop: object = None                    # callable() -> bool, asked once per block: True ends the run early
 
 
 @dataclass
@@ -317,7 +318,8 @@ def run(cfg: RunConfig) -> RunResult:
     pace = sched.pace if cfg.realtime else None
     imu_send_block = getattr(imu_link, "send_block", None)
     tick_fn = sched.tick
-    while tick < n_ticks:
+    stop = cfg.stop or (lambda: False)
+    while tick < n_ticks and not stop():
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
         c1 = clock()
@@ -366,6 +368,8 @@ def run(cfg: RunConfig) -> RunResult:
             cfg.progress(tick / n_ticks)
     loop_wall_s = time.perf_counter() - wall0
     loop_cpu_s = time.process_time() - cpu0
+    if tick < n_ticks:              # stopped early: the result covers what was simulated
+        duration_s = tick * TICK_US / 1e6
     if hasattr(plant, "close"):
         plant.close()
     worker_step_s = getattr(plant, "step_ns", 0) * 1e-9

@@ -159,8 +159,9 @@ def load_scenario(name_or_path: str) -> dict:
         if key not in data["home"]:
             raise ScenarioError(f"{p}: missing required key 'home.{key}'")
     _check_vehicle(data, str(p))
-    data.setdefault("seed", 1)
+    # no default seed here: resolve_seed() tells a scenario's own seed from the default
     data.setdefault("sensor_profile", "default")
+    _check_sensor_profile(data["sensor_profile"], str(p))
     data.setdefault("convergence_s", 5.0)
     data.setdefault("manoeuvre", [])
     wind = data.setdefault("wind", {})
@@ -169,6 +170,31 @@ def load_scenario(name_or_path: str) -> dict:
     _check_links(data.get("links") or {}, str(p))
     data["_path"] = str(p)
     return data
+
+
+DEFAULT_SEED = 1
+
+
+def resolve_seed(sc: dict, cli_seed: int | None) -> tuple[int, str]:
+    """The run's seed and its source: ``--seed`` (``cli_seed``), else the scenario's ``seed``, else 1.
+
+    Returns ``(seed, source)`` with source ``"--seed"``, ``"scenario"`` or ``"default"``.
+    """
+    if cli_seed is not None:
+        return int(cli_seed), "--seed"
+    if "seed" in sc:
+        return int(sc["seed"]), "scenario"
+    return DEFAULT_SEED, "default"
+
+
+def _check_sensor_profile(name: str, where: str) -> None:
+    """An unknown or invalid sensor profile is a scenario error (one line, with the known profiles)."""
+    from .sensors import load_profile
+
+    try:
+        load_profile(name)
+    except ValueError as e:
+        raise ScenarioError(f"{where}: 'sensor_profile': {e}") from None
 
 
 def _check_links(table: dict, where: str) -> None:

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 
 
 class UsageError(Exception):
@@ -220,15 +221,102 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _kfsitl_files() -> tuple[str, ...]:
+    """Every file name kfsitl writes into an out dir (run and profile), from the writers' own lists."""
+    from tools.profile import PROFILE_FILES
+    from tools.report import RUN_FILES
+
+    return RUN_FILES + PROFILE_FILES
+
+
 def _prepare_out(path: Path) -> Path:
+    """Create the out dir, check that it is writable and remove an earlier run's outputs from it.
+
+    Only kfsitl's own file names are removed (_kfsitl_files); a used folder is never refused.
+    """
+    from tools.report import clean_out_dir
+
     try:
         path.mkdir(parents=True, exist_ok=True)
         probe = path / ".kfsitl-write-test"
         probe.write_text("")
         probe.unlink()
+        clean_out_dir(path, _kfsitl_files())
     except OSError as e:
         raise UsageError(f"cannot write to output directory {str(path)!r}: {e.strerror or e}") from None
     return path
+
+
+def _check_out_file(path: str | None, flag: str) -> None:
+    """An output file (``--json FILE``) must be writable: checked before the work, not after it."""
+    if path is None:
+        return
+    p = Path(path)
+    parent = p.parent
+    if p.is_dir():
+        raise UsageError(f"cannot write {flag} {path!r}: it is a directory")
+    if not parent.is_dir():
+        raise UsageError(f"cannot write {flag} {path!r}: no such directory {str(parent)!r}")
+    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
+        raise UsageError(f"cannot write {flag} {path!r}: permission denied")
+
+
+def _mavlink_url(text: str) -> str | None:
+    """``--mavlink-out`` checked as MavlinkOut will use it: the syntax, then that the host resolves.
+
+    Returns the URL, or None for ``none``; a bad one is a UsageError before any work starts.
+    """
+    import socket
+
+    from links.mavlink_out import MavlinkUrlError, parse_mavlink_url
+
+    if text.strip().lower() == "none":
+        return None
+    try:
+        host, port = parse_mavlink_url(text)
+    except MavlinkUrlError as e:
+        raise UsageError(str(e)) from None
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise UsageError(f"bad --mavlink-out {text!r}: cannot resolve host {host!r} ({e})") from None
+    return text
+
+
+class _StopOnCtrlC:
+    """Ctrl-C during a run's loop ends the loop after the current block, so that the outputs cover
+    what was simulated (exit 130); before the loop (start-up, compiling), or a second time, it aborts.
+
+    ``requested`` is the RunConfig.stop callable: the loop asks it once per block.
+    """
+
+    def __init__(self):
+        self.stopped = False
+        self._in_loop = False
+        self._old = None
+
+    def requested(self) -> bool:
+        self._in_loop = True
+        return self.stopped
+
+    def _on_sigint(self, signum, frame) -> None:
+        if self.stopped or not self._in_loop:
+            raise KeyboardInterrupt
+        self.stopped = True
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._on_sigint)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        import signal
+
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
 
 
 def _zenoh_settings(args) -> dict:
@@ -265,25 +353,33 @@ def _gcs_settings(args) -> dict:
     return out
 
 
+def _check_smooth(args, sc: dict) -> None:
+    if not args.smooth:
+        return
+    from tools.smooth import MAX_SMOOTH_S
+
+    if args.filter not in ("eskf", "eskf15"):
+        raise UsageError(f"--smooth needs --filter eskf or eskf15 (the RTS replays the ESKF), not {args.filter}")
+    if float(args.duration if args.duration is not None else sc["duration_s"]) > MAX_SMOOTH_S:
+        raise UsageError(f"--smooth keeps the filter history in memory: runs up to {MAX_SMOOTH_S:g} s")
+
+
 def cmd_run(args) -> int:
     wall_start = time.perf_counter()
-    from hil.scenario import ScenarioError, load_scenario
-    from links.mavlink_out import MavlinkUrlError, parse_mavlink_url
+    from hil.scenario import ScenarioError, load_scenario, resolve_seed
+    from links.mavlink_out import MavlinkUrlError
 
+    # everything that can fail on the user's input is checked before the out dir is touched
     try:
         sc = load_scenario(args.scenario)
     except ScenarioError as e:
         raise UsageError(str(e)) from None
-    url = None if args.mavlink_out.lower() == "none" else args.mavlink_out
-    if url is not None:
-        try:
-            parse_mavlink_url(url)
-        except MavlinkUrlError as e:
-            raise UsageError(str(e)) from None
+    seed, seed_source = resolve_seed(sc, args.seed)
+    url = _mavlink_url(args.mavlink_out)
     zenoh = _zenoh_settings(args)
     gcs = _gcs_settings(args)
-    out = Path(args.out) if args.out else Path("runs") / f"{sc['name']}-{args.filter}-{args.seed}"
-    out = _prepare_out(out)
+    _check_smooth(args, sc)
+    out = _prepare_out(Path(args.out) if args.out else Path("runs") / f"{sc['name']}-{args.filter}-{seed}")
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
@@ -292,28 +388,24 @@ def cmd_run(args) -> int:
     def progress(frac: float) -> None:
         print(f"\r  simulating... {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
 
-    cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=args.seed,
+    ctrl_c = _StopOnCtrlC()
+    cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
                     duration_s=args.duration, out_dir=out, realtime=args.realtime, mavlink_out=url,
                     quiet=args.quiet, progress=None if args.quiet or not sys.stderr.isatty() else progress,
                     budgets=load_budgets(), links=args.links, smooth=args.smooth, plant=args.plant,
-                    px4_sim=args.px4_sim,
+                    px4_sim=args.px4_sim, stop=ctrl_c.requested,
                     **zenoh, **gcs)
-    if args.smooth:
-        from tools.smooth import MAX_SMOOTH_S
-
-        if args.filter not in ("eskf", "eskf15"):
-            raise UsageError(f"--smooth needs --filter eskf or eskf15 (the RTS replays the ESKF), not {args.filter}")
-        if float(args.duration if args.duration is not None else sc["duration_s"]) > MAX_SMOOTH_S:
-            raise UsageError(f"--smooth keeps the filter history in memory: runs up to {MAX_SMOOTH_S:g} s")
     if not args.quiet:
-        print(f"kfsitl run: scenario {sc['name']}, filter {args.filter} ({args.dtype}), seed {args.seed}, "
-              f"out {out}", flush=True)
+        mapping = args.links or (sc.get("links") or {}).get("mapping", "default")
+        print(f"kfsitl run: scenario {sc['name']}, filter {args.filter} ({args.dtype}), seed {seed} ({seed_source}), "
+              f"links {mapping}, sensor profile {sc['sensor_profile']}, out {out}", flush=True)
     from links.hil_mapping import LinkSetupError
     from links.zenoh_link import ZenohError
 
     try:
-        res = run(cfg)
-    except (ZenohError, LinkSetupError) as e:
+        with ctrl_c:
+            res = run(cfg)
+    except (ZenohError, LinkSetupError, ScenarioError, MavlinkUrlError) as e:
         raise UsageError(str(e)) from None
     if cfg.progress is not None:
         print(file=sys.stderr)
@@ -324,12 +416,16 @@ def cmd_run(args) -> int:
             res.raw["smoothed"] = smooth_run(res)
         except ValueError as e:
             raise UsageError(f"--smooth: {e}") from None
-    rep = write_outputs(res, out, wall_start)
+    rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=ctrl_c.stopped)
     if not args.quiet:
         print_summary(rep, out)
         note = (rep.get("links", {}).get("zenoh") or {}).get("note")
         if note:
             print(f"kfsitl: note: zenoh: {note}", file=sys.stderr)
+    if ctrl_c.stopped:
+        print(f"kfsitl: interrupted: {rep['duration_s']:.1f} s simulated; the outputs in {out}/ cover that part",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -340,17 +436,25 @@ def _f(v, fmt="{:.2f}") -> str:
 def print_summary(rep: dict, out: Path) -> None:
     a, p = rep["attitude_rmse_deg"], rep["position_rmse_m"]
     est = rep["timing_us"].get("estimator", {})
-    print(f"  simulated {rep['duration_s']:.1f} s, scored after {rep['convergence_s']:.1f} s")
-    print(f"  attitude RMSE   roll {_f(a['roll'], '{:.3f}')}°  pitch {_f(a['pitch'], '{:.3f}')}°  "
-          f"yaw {_f(a['yaw'], '{:.3f}')}°")
-    print(f"  position RMSE   horizontal {_f(p['horizontal'])} m  vertical {_f(p['down'])} m")
-    if "smoothed_attitude_rmse_deg" in rep:
-        sa, sp = rep["smoothed_attitude_rmse_deg"], rep["smoothed_position_rmse_m"]
-        print(f"  smoothed (RTS)  roll {_f(sa['roll'], '{:.3f}')}°  pitch {_f(sa['pitch'], '{:.3f}')}°  "
-              f"yaw {_f(sa['yaw'], '{:.3f}')}°  horizontal {_f(sp['horizontal'])} m  vertical {_f(sp['down'])} m")
+    print(f"  simulated {rep['duration_s']:.1f} s" + (" (interrupted)" if rep.get("interrupted") else ""))
+    if rep["scored_samples"]:
+        w = rep["scored_window_s"]
+        print(f"  scored {rep['scored_samples']} samples (10 ms rows) over {w[0]:.2f}–{w[1]:.2f} s, "
+              f"after convergence_s = {rep['convergence_s']:g} s")
+        print(f"  attitude RMSE   roll {_f(a['roll'], '{:.3f}')}°  pitch {_f(a['pitch'], '{:.3f}')}°  "
+              f"yaw {_f(a['yaw'], '{:.3f}')}°")
+        print(f"  position RMSE   horizontal {_f(p['horizontal'])} m  vertical {_f(p['down'])} m")
+        if "smoothed_attitude_rmse_deg" in rep:
+            sa, sp = rep["smoothed_attitude_rmse_deg"], rep["smoothed_position_rmse_m"]
+            print(f"  smoothed (RTS)  roll {_f(sa['roll'], '{:.3f}')}°  pitch {_f(sa['pitch'], '{:.3f}')}°  "
+                  f"yaw {_f(sa['yaw'], '{:.3f}')}°  horizontal {_f(sp['horizontal'])} m  "
+                  f"vertical {_f(sp['down'])} m")
+    else:
+        print(f"  not scored: {rep['score_note']}")
     print(f"  real-time factor {_f(rep['realtime_factor'], '{:.1f}')}×  (start-up {rep['startup_s']:.1f} s)")
     print(f"  estimator step  p50 {_f(est.get('p50'), '{:.1f}')} µs  p99 {_f(est.get('p99'), '{:.1f}')} µs")
-    print(f"  outputs in {out}/ (report.json, estimate.csv, truth.csv, telemetry.tlog)")
+    written = [name for name in _kfsitl_files() if (out / name).is_file()]   # the folder was cleaned first
+    print(f"  outputs in {out}/ ({', '.join(written)})")
 
 
 def cmd_scenarios(args) -> int:
@@ -374,6 +478,8 @@ def main(argv=None) -> int:
             from tools.profile import cmd_profile
 
             return cmd_profile(args, UsageError, _prepare_out)
+        if args.cmd in ("allan", "bench"):
+            _check_out_file(args.json, "--json")
         if args.cmd == "allan":
             from tools.allan_cli import AllanInputError, run_allan
 
@@ -402,7 +508,7 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("kfsitl: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 

@@ -6,7 +6,7 @@ named on its own line), 2 for bad input (a malformed budget file, an unknown sce
 
 ``profile.json``::
 
-    {"scenario", "filter", "seed", "duration_s", "target_scale", "realtime_factor", "budget_file",
+    {"scenario", "filter", "seed", "seed_source", "duration_s", "target_scale", "realtime_factor", "budget_file",
      "tasks": {<task>: {p50_us, p99_us, max_us, budget_us, overruns, runs, start_jitter_us, load_pct}},
      "frame": {frames, load_pct: {p50, p99, max}, overruns, budget_load_p99_pct},
      "latency_ms": {<stage>: {p50, p99, max, count, budget}},
@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 EXIT_BROKEN = 1
+PROFILE_FILES = ("profile.json", "profile.png")     # what cmd_profile writes into its out dir
 
 
-def build_profile(res, budgets) -> dict:
+def build_profile(res, budgets, seed_source: str = "default") -> dict:
     k = res.config.target_scale
     tasks = {}
     for name, t in res.timing_us.items():
@@ -39,7 +40,7 @@ def build_profile(res, budgets) -> dict:
     frame = {**res.frame, "budget_load_p99_pct": budgets.frame.get("load_p99_pct")}
     broken = budgets.evaluate(tasks, latency, frame)
     return {"scenario": res.config.scenario["name"], "filter": res.config.filter, "seed": res.config.seed,
-            "duration_s": res.duration_s, "target_scale": k,
+            "seed_source": seed_source, "duration_s": res.duration_s, "target_scale": k,
             "realtime_factor": res.duration_s / res.loop_wall_s if res.loop_wall_s > 0 else None,
             "budget_file": budgets.source, "tasks": tasks, "frame": frame, "latency_ms": latency,
             "layers_s": res.layers_s, "budgets_ok": not broken, "broken": broken}
@@ -119,7 +120,7 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
     """Run the profile; ``usage_error`` is the CLI's exit-2 exception type, ``prepare_out`` its out-dir check."""
     from firmware_sim.budgets import BudgetError, load_budgets
     from hil.run import RunConfig, run
-    from hil.scenario import ScenarioError, load_scenario
+    from hil.scenario import ScenarioError, load_scenario, resolve_seed
 
     try:
         budgets = load_budgets(args.budget)
@@ -129,22 +130,25 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
         sc = load_scenario(args.scenario)
     except ScenarioError as e:
         raise usage_error(str(e)) from None
-    out = prepare_out(Path(args.out) if args.out else Path("runs") / f"profile-{sc['name']}-{args.filter}-{args.seed}")
-    cfg = RunConfig(scenario=sc, filter=args.filter, seed=args.seed, duration_s=args.duration, out_dir=None,
+    seed, seed_source = resolve_seed(sc, args.seed)
+    out = prepare_out(Path(args.out) if args.out else Path("runs") / f"profile-{sc['name']}-{args.filter}-{seed}")
+    duration_s = float(args.duration if args.duration is not None else sc["duration_s"])
+    cfg = RunConfig(scenario=sc, filter=args.filter, seed=seed, duration_s=duration_s, out_dir=None,
                     mavlink_out=None, quiet=True, target_scale=args.target_scale, budgets=budgets)
-    print(f"kfsitl profile: scenario {sc['name']}, filter {args.filter}, seed {args.seed}, "
-          f"target scale {args.target_scale:g}, budgets {budgets.source}", flush=True)
+    print(f"kfsitl profile: scenario {sc['name']}, {duration_s:g} s, filter {args.filter}, seed {seed} "
+          f"({seed_source}), sensor profile {sc['sensor_profile']}, target scale {args.target_scale:g}, "
+          f"budgets {budgets.source}", flush=True)
     try:
         res = run(cfg)
     except BudgetError as e:
         raise usage_error(str(e)) from None
-    prof = build_profile(res, budgets)
+    prof = build_profile(res, budgets, seed_source)
     from tools.report import _clean
 
     (out / "profile.json").write_text(json.dumps(_clean(prof), indent=2, allow_nan=False) + "\n")
     write_png(out / "profile.png", res, prof)
     print_table(prof)
-    print(f"  outputs in {out}/ (profile.json, profile.png)")
+    print(f"  outputs in {out}/ ({', '.join(PROFILE_FILES)})")
     if prof["broken"]:
         for line in prof["broken"]:
             print(f"kfsitl profile: budget broken: {line}")

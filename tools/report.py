@@ -14,6 +14,9 @@ import numpy as np
 
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
               "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps"]
+# every file a run writes into its out dir (this module, hil/run.py: telemetry.tlog and params.txt);
+# a run removes these from the folder before it starts, so a reused folder never mixes two runs
+RUN_FILES = ("report.json", "estimate.csv", "truth.csv", "smoothed.csv", "telemetry.tlog", "params.txt")
 EST_COLS = TRUTH_COLS + ["sigma_roll_deg", "sigma_pitch_deg", "sigma_yaw_deg", "sigma_pn_m", "sigma_pe_m", "sigma_pd_m"]
 
 
@@ -29,8 +32,20 @@ def _rms(a) -> float | None:
 
 
 def metrics(res, convergence_s: float) -> dict:
+    """RMSEs over the aligned rows at or after ``convergence_s``; none when the run ends by then.
+
+    ``scored_window_s`` is ``[first, last]`` scored row time (s), or None; ``score_note`` says why
+    nothing was scored.
+    """
     t_s = res.t_us * 1e-6
     sel = res.valid & (t_s >= convergence_s)
+    note = None
+    if res.duration_s <= convergence_s:     # a last row at exactly convergence_s is no score
+        sel[:] = False
+        note = (f"the run ended at {res.duration_s:g} s, not after convergence_s = {convergence_s:g} s: "
+                f"nothing scored (run longer, or lower the scenario's convergence_s)")
+    elif not sel.any():
+        note = f"no aligned estimate after convergence_s = {convergence_s:g} s: nothing scored"
     tr, es = res.truth, res.estimate
     de = wrap_deg(es["euler_deg"][sel] - tr["euler_deg"][sel])
     dp = es["p"][sel] - tr["p"][sel]
@@ -42,6 +57,8 @@ def metrics(res, convergence_s: float) -> dict:
                             "horizontal": horiz},
         "velocity_rmse_mps": {"north": _rms(dv[:, 0]), "east": _rms(dv[:, 1]), "down": _rms(dv[:, 2])},
         "scored_samples": int(sel.sum()),
+        "scored_window_s": [float(t_s[sel][0]), float(t_s[sel][-1])] if sel.any() else None,
+        "score_note": note,
     }
 
 
@@ -110,7 +127,9 @@ def _clean(o):
     return o
 
 
-def build_report(res) -> dict:
+def build_report(res, seed_source: str = "default", interrupted: bool = False) -> dict:
+    """report.json's content; ``seed_source`` is resolve_seed's ``--seed | scenario | default``,
+    ``interrupted`` that the run was stopped early (Ctrl-C): it covers what was simulated."""
     cfg = res.config
     sc = cfg.scenario
     conv = float(sc.get("convergence_s", 5.0))
@@ -119,6 +138,8 @@ def build_report(res) -> dict:
         "filter": cfg.filter,
         "dtype": cfg.dtype,
         "seed": cfg.seed,
+        "seed_source": seed_source,
+        "interrupted": interrupted,
         "duration_s": res.duration_s,
         "realtime_factor": res.duration_s / res.loop_wall_s if res.loop_wall_s > 0 else None,
         "startup_s": res.startup_s,
@@ -148,7 +169,8 @@ def build_report(res) -> dict:
     return rep
 
 
-def write_outputs(res, out_dir: Path, wall_start: float) -> dict:
+def write_outputs(res, out_dir: Path, wall_start: float, seed_source: str = "default",
+                  interrupted: bool = False) -> dict:
     import time
 
     out_dir = Path(out_dir)
@@ -157,7 +179,7 @@ def write_outputs(res, out_dir: Path, wall_start: float) -> dict:
     est = np.column_stack([es["euler_deg"], es["q"], es["p"], es["v"], es["sigma_euler_deg"], es["sigma_p"]])
     write_csv(out_dir / "truth.csv", TRUTH_COLS, res.t_us, truth)
     write_csv(out_dir / "estimate.csv", EST_COLS, res.t_us, est)
-    rep = build_report(res)
+    rep = build_report(res, seed_source, interrupted)
     sm = (getattr(res, "raw", None) or {}).get("smoothed")
     if sm is not None:
         se = sm["estimate"]
@@ -172,3 +194,17 @@ def write_outputs(res, out_dir: Path, wall_start: float) -> dict:
     rep["wall_s"] = time.perf_counter() - wall_start
     (out_dir / "report.json").write_text(json.dumps(_clean(rep), indent=2, allow_nan=False) + "\n")
     return rep
+
+
+def clean_out_dir(out_dir: Path, names) -> list[str]:
+    """Remove the files ``names`` from ``out_dir`` (an earlier run's outputs); return those removed.
+
+    Only these names, only regular files or links: anything else in the folder is the user's.
+    """
+    removed = []
+    for name in names:
+        f = Path(out_dir) / name
+        if f.is_file() or f.is_symlink():
+            f.unlink()
+            removed.append(name)
+    return removed
