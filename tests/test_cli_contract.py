@@ -90,6 +90,19 @@ def test_tlog_is_readable_and_stamped_with_sim_time(slice10):
         assert abs(ts * 1000 - tb) <= 1.0                    # estimate time = send time here
 
 
+def _bad_profile_scenario(tmp_path):
+    """cruise.toml with an unknown sensor profile."""
+    from tests.conftest import ROOT
+
+    text = (ROOT / "hil" / "scenarios" / "cruise.toml").read_text()
+    assert 'sensor_profile = "default"' in text
+    path = tmp_path / "badprof.toml"
+    path.write_text(text.replace('sensor_profile = "default"', 'sensor_profile = "no_such_profile"'))
+    return path
+
+
+# {tmp} is the test's tmp_path, {badprof} a scenario file naming an unknown sensor profile; no case may
+# leave {tmp}/out behind (input is checked before the out folder is created)
 @pytest.mark.parametrize("args, needle", [
     (["run", "--scenario", "no_such_scenario"], "unknown scenario"),
     (["run", "--filter", "kalman9000"], "invalid choice"),
@@ -100,15 +113,26 @@ def test_tlog_is_readable_and_stamped_with_sim_time(slice10):
     (["run", "--mavlink-out", "tcp:nowhere"], "mavlink-out"),
     (["run", "--out", "/proc/kfsitl-cannot-write"], "cannot write"),
     (["run", "--scenario", "/nonexistent/file.toml"], "not found"),
+    (["run", "--scenario", "{badprof}", "--out", "{tmp}/out"], "unknown sensor profile 'no_such_profile' (known: "),
+    (["profile", "--scenario", "{badprof}", "--out", "{tmp}/out"], "unknown sensor profile 'no_such_profile'"),
+    (["run", "--mavlink-out", "udpout:nohost.invalid:14550", "--out", "{tmp}/out"], "cannot resolve host"),
+    (["run", "--scenario", "no_such_scenario", "--out", "{tmp}/out"], "unknown scenario"),
+    (["bench", "kernels", "--json", "/nonexistent/x.json"], "--json"),
+    (["bench", "sitl", "--quick", "--json", "{tmp}"], "directory"),
+    (["allan", "--hours", "0.1", "--json", "/nonexistent/x.json"], "--json"),
 ])
-def test_bad_input_exits_2_with_one_clear_line(args, needle):
-    r = kfsitl(*args, timeout=120)
+def test_bad_input_exits_2_with_one_clear_line(args, needle, tmp_path):
+    subst = {"{tmp}": str(tmp_path), "{badprof}": str(_bad_profile_scenario(tmp_path))}
+    for k, v in subst.items():
+        args = [a.replace(k, v) for a in args]
+    r = kfsitl(*args, timeout=120)        # a bad output path fails before the work: well within this
     assert r.returncode == 2, (r.stdout, r.stderr)
     assert "Traceback" not in r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     errors = [ln for ln in lines if "error" in ln]
     assert len(errors) == 1 and needle in errors[0], r.stderr
     assert len(lines) == 1 or (len(lines) == 2 and lines[0].startswith("usage"))
+    assert not (tmp_path / "out").exists()
 
 
 def test_bad_scenario_toml_names_file_and_key(tmp_path):
