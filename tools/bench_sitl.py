@@ -22,10 +22,12 @@ CASES = (("default", []), ("hil", ["--links", "hil"]))
 
 
 def _one(name: str, extra: list[str], duration_s: float, scenario: str) -> dict:
-    from tools.cli import main
+    from tools.cli import EXIT_INTERRUPTED, main
 
     with tempfile.TemporaryDirectory(prefix=f"kfsitl-bench-{name}-") as d:
         rc = main(["run", "--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet", *extra])
+        if rc == EXIT_INTERRUPTED:          # Ctrl-C ended the run early: its figures are not the bench's
+            raise KeyboardInterrupt
         if rc != 0:
             raise RuntimeError(f"bench sitl case {name}: kfsitl run exited {rc}")
         rep = json.loads((Path(d) / "report.json").read_text())
