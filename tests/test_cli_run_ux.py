@@ -207,3 +207,19 @@ def test_version():
     r = kfsitl("--version", timeout=60)
     assert r.returncode == 0, r.stderr
     assert r.stdout.startswith(f"kfsitl {version('kfsitl')}")
+
+
+def test_prepare_out_removes_only_kfsitl_files(tmp_path):
+    from tools.cli import UsageError, _kfsitl_files, _prepare_out
+
+    for name in _kfsitl_files():
+        (tmp_path / name).write_text("old")
+    (tmp_path / "mine.csv").write_text("keep")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "report.json").write_text("keep")     # only the folder's own files are kfsitl's
+    assert _prepare_out(tmp_path) == tmp_path
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.csv", "sub"]
+    assert (tmp_path / "sub" / "report.json").read_text() == "keep"
+    (tmp_path / "report.json").mkdir()
+    with pytest.raises(UsageError, match="report.json is in the way"):
+        _prepare_out(tmp_path)
