@@ -110,6 +110,16 @@ def test_outputs_line_lists_every_file_written(short3):
     assert {"report.json", "estimate.csv", "truth.csv", "telemetry.tlog", "params.txt"} <= listed
 
 
+def test_outputs_line_of_a_smoothed_run_names_smoothed_csv(tmp_path):
+    r = kfsitl("run", "--duration", "7", "--smooth", "--out", str(tmp_path), *QUICK, timeout=600)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if "outputs in" in ln)
+    assert set(re.search(r"\((.*)\)", line).group(1).split(", ")) == {p.name for p in tmp_path.iterdir()}
+    assert "smoothed.csv" in line and "smoothed (RTS)" in r.stdout
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["smoothed_attitude_rmse_deg"]["roll"] is not None
+
+
 def test_header_names_link_mapping_and_sensor_profile(short3):
     _, r = short3
     header = r.stdout.splitlines()[0]

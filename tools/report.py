@@ -32,6 +32,11 @@ def _rms(a) -> float | None:
     return float(np.sqrt(np.mean(a * a)))
 
 
+def _ends_after(t_us: np.ndarray, convergence_s: float) -> bool:
+    """The rows (10 ms, the last at the run's end) reach past ``convergence_s``: the run can be scored."""
+    return bool(t_us.size) and int(t_us[-1]) > convergence_s * 1e6
+
+
 def metrics(res, convergence_s: float) -> dict:
     """RMSEs over the aligned rows at or after ``convergence_s``; none when the run ends by then.
 
@@ -41,9 +46,10 @@ def metrics(res, convergence_s: float) -> dict:
     t_s = res.t_us * 1e-6
     sel = res.valid & (t_s >= convergence_s)
     note = None
-    if res.duration_s <= convergence_s:     # a last row at exactly convergence_s is no score
+    if not _ends_after(res.t_us, convergence_s):     # a last row at exactly convergence_s is no score
         sel[:] = False
-        note = (f"the run ended at {res.duration_s:g} s, not after convergence_s = {convergence_s:g} s: "
+        end_s = float(t_s[-1]) if t_s.size else 0.0
+        note = (f"the run ended at {end_s:g} s, not after convergence_s = {convergence_s:g} s: "
                 f"nothing scored (run longer, or lower the scenario's convergence_s)")
     elif not sel.any():
         note = f"no aligned estimate after convergence_s = {convergence_s:g} s: nothing scored"
@@ -75,7 +81,7 @@ def nees_summary(res, convergence_s: float) -> dict | None:
     from tools.nees import nees_per_epoch
 
     n = nees_per_epoch(log, truth)
-    sel = n["t_us"] >= convergence_s * 1e6
+    sel = (n["t_us"] >= convergence_s * 1e6) & _ends_after(res.t_us, convergence_s)
     out = {}
     for name, v in n.items():
         if name == "t_us":
