@@ -220,9 +220,10 @@ def test_version():
 
 
 def test_prepare_out_removes_only_kfsitl_files(tmp_path):
-    from tools.cli import UsageError, _kfsitl_files, _prepare_out
+    from tools.cli import UsageError, _prepare_out
+    from tools.outputs import kfsitl_files
 
-    for name in _kfsitl_files():
+    for name in kfsitl_files():
         (tmp_path / name).write_text("old")
     (tmp_path / "mine.csv").write_text("keep")
     (tmp_path / "sub").mkdir()

@@ -221,44 +221,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _kfsitl_files() -> tuple[str, ...]:
-    """Every file name kfsitl writes into an out dir (run and profile), from the writers' own lists."""
-    from tools.profile import PROFILE_FILES
-    from tools.report import RUN_FILES
-
-    return RUN_FILES + PROFILE_FILES
-
-
 def _prepare_out(path: Path) -> Path:
-    """Create the out dir, check that it is writable and remove an earlier run's outputs from it.
-
-    Only kfsitl's own file names are removed (_kfsitl_files); a used folder is never refused.
-    """
-    from tools.report import clean_out_dir
+    """tools.outputs.prepare_out_dir, its errors as UsageError (exit 2)."""
+    from tools.outputs import OutputPathError, prepare_out_dir
 
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".kfsitl-write-test"
-        probe.write_text("")
-        probe.unlink()
-        clean_out_dir(path, _kfsitl_files())
-    except OSError as e:
-        raise UsageError(f"cannot write to output directory {str(path)!r}: {e.strerror or e}") from None
-    return path
+        return prepare_out_dir(path)
+    except OutputPathError as e:
+        raise UsageError(str(e)) from None
 
 
 def _check_out_file(path: str | None, flag: str) -> None:
-    """An output file (``--json FILE``) must be writable: checked before the work, not after it."""
-    if path is None:
-        return
-    p = Path(path)
-    parent = p.parent
-    if p.is_dir():
-        raise UsageError(f"cannot write {flag} {path!r}: it is a directory")
-    if not parent.is_dir():
-        raise UsageError(f"cannot write {flag} {path!r}: no such directory {str(parent)!r}")
-    if not os.access(parent, os.W_OK | os.X_OK) or (p.exists() and not os.access(p, os.W_OK)):
-        raise UsageError(f"cannot write {flag} {path!r}: permission denied")
+    from tools.outputs import OutputPathError, check_out_file
+
+    try:
+        check_out_file(path, flag)
+    except OutputPathError as e:
+        raise UsageError(str(e)) from None
 
 
 def _mavlink_url(text: str) -> str | None:
@@ -281,42 +260,6 @@ def _mavlink_url(text: str) -> str | None:
     except (socket.gaierror, UnicodeError) as e:
         raise UsageError(f"bad --mavlink-out {text!r}: cannot resolve host {host!r} ({e})") from None
     return text
-
-
-class _StopOnCtrlC:
-    """Ctrl-C during a run's loop ends the loop after the current block, so that the outputs cover
-    what was simulated (exit 130); before the loop (start-up, compiling), or a second time, it aborts.
-
-    ``requested`` is the RunConfig.stop callable: the loop asks it once per block.
-    """
-
-    def __init__(self):
-        self.stopped = False
-        self._in_loop = False
-        self._old = None
-
-    def requested(self) -> bool:
-        self._in_loop = True
-        return self.stopped
-
-    def _on_sigint(self, signum, frame) -> None:
-        if self.stopped or not self._in_loop:
-            raise KeyboardInterrupt
-        self.stopped = True
-
-    def __enter__(self):
-        import signal
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._on_sigint)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        import signal
-
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
 
 
 def _zenoh_settings(args) -> dict:
@@ -383,12 +326,13 @@ def cmd_run(args) -> int:
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
+    from tools.interrupt import StopOnCtrlC
     from tools.report import write_outputs
 
     def progress(frac: float) -> None:
         print(f"\r  simulating... {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
 
-    ctrl_c = _StopOnCtrlC()
+    ctrl_c = StopOnCtrlC()
     cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
                     duration_s=args.duration, out_dir=out, realtime=args.realtime, mavlink_out=url,
                     quiet=args.quiet, progress=None if args.quiet or not sys.stderr.isatty() else progress,
@@ -453,7 +397,9 @@ def print_summary(rep: dict, out: Path) -> None:
         print(f"  not scored: {rep['score_note']}")
     print(f"  real-time factor {_f(rep['realtime_factor'], '{:.1f}')}×  (start-up {rep['startup_s']:.1f} s)")
     print(f"  estimator step  p50 {_f(est.get('p50'), '{:.1f}')} µs  p99 {_f(est.get('p99'), '{:.1f}')} µs")
-    written = [name for name in _kfsitl_files() if (out / name).is_file()]   # the folder was cleaned first
+    from tools.outputs import kfsitl_files
+
+    written = [name for name in kfsitl_files() if (out / name).is_file()]   # the folder was cleaned first
     print(f"  outputs in {out}/ ({', '.join(written)})")
 
 

@@ -6,7 +6,6 @@ position RMSE per NED axis and horizontal = √mean(eN² + eE²); velocity RMSE 
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 from pathlib import Path
@@ -201,20 +200,3 @@ def write_outputs(res, out_dir: Path, wall_start: float, seed_source: str = "def
     rep["wall_s"] = time.perf_counter() - wall_start
     (out_dir / "report.json").write_text(json.dumps(_clean(rep), indent=2, allow_nan=False) + "\n")
     return rep
-
-
-def clean_out_dir(out_dir: Path, names) -> list[str]:
-    """Remove the files ``names`` from ``out_dir`` (an earlier run's outputs); return those removed.
-
-    Only these names, only regular files or links: anything else in the folder is the user's. A
-    folder in the way of one of them raises IsADirectoryError (the run could not write that file).
-    """
-    removed = []
-    for name in names:
-        f = Path(out_dir) / name
-        if f.is_file() or f.is_symlink():
-            f.unlink()
-            removed.append(name)
-        elif f.exists():
-            raise IsADirectoryError(errno.EISDIR, f"{name} is in the way (not a file)", str(f))
-    return removed
