@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
 
 
 class UsageError(Exception):
@@ -57,25 +58,42 @@ class _Parser(argparse.ArgumentParser):
                               f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from firmware_sim.estimator_task import FILTERS
+BENCH_TARGETS = {
+    "kernels": ("our compiled filter kernels against FilterPy, a NumPy ESKF and ahrs",
+                "Time the compiled kernels (ESKF predict and update, InEKF, MEKF; after warm-up) against FilterPy, "
+                "a straightforward NumPy ESKF-15 and the ahrs package, in one process: µs per step, median of "
+                "several repeats, one call from Python per step on both sides (as the 1 kHz scheduler calls a "
+                "kernel), batched figures too, and the ratios."),
+    "links": ("our DroneCAN, MAVLink and zenoh codecs against their reference libraries",
+              "Time one encode + one decode per message (µs, median of repeats): DroneCAN RawIMU, "
+              "MagneticFieldStrength2, StaticPressure and Fix2 against the dronecan package; MAVLink HIL_SENSOR "
+              "and ATTITUDE against raw pymavlink; the zenoh STATE payload against a bare struct pack/unpack. "
+              "Also the bytes on the wire per message. Same JSON shape as `bench kernels`."),
+    "sim": ("the plant and all sensor models per 1 kHz tick against bare JSBSim",
+            "Time, in µs of CPU time per simulated 1 ms tick, the plant (c172x in the run's 1000-tick blocks) "
+            "alone and with the IMU, magnetometer, baro and GNSS models of the default profile, and the F450 "
+            "with its controller, against JSBSim's bare FGFDMExec.run(). Same JSON shape as `bench kernels`."),
+    "sitl": ("the real-time factor of whole SITL runs, with a per-layer breakdown",
+             "Run the default scenario as `kfsitl run` does, with the CLI's defaults (default link mapping, and "
+             "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
+             "loop's host time (60 s runs; 10 s with --quick)."),
+}
 
-    p = _Parser(prog="kfsitl", description="SITL test bench for flight estimators "
-                                "(JSBSim plant → sensors → links → firmware scheduler → Numba filters).")
-    sub = p.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
-    sub.required = True
 
+def _add_run(sub, filters: dict) -> None:
     r = sub.add_parser("run", help="run one SITL scenario and write report.json, CSVs and a tlog",
                        description="Run one SITL scenario in lockstep (or --realtime) and print a summary.")
     r.add_argument("--scenario", default="cruise", metavar="NAME|FILE",
                    help="built-in scenario name (see `kfsitl scenarios`) or a .toml file (default: cruise)")
-    r.add_argument("--filter", default="eskf", choices=sorted(FILTERS),
-                   help="estimator: " + "; ".join(f"{k} = {v}" for k, v in FILTERS.items()) + " (default: eskf)")
+    r.add_argument("--filter", default="eskf", choices=sorted(filters),
+                   help="estimator: " + "; ".join(f"{k} = {v}" for k, v in filters.items()) + " (default: eskf)")
     r.add_argument("--duration", type=_positive_float, default=None, metavar="S",
                    help="simulated seconds (default: the scenario's own duration)")
-    r.add_argument("--seed", type=_seed, default=1, metavar="N", help="random seed for all noise streams (default: 1)")
+    r.add_argument("--seed", type=_seed, default=None, metavar="N",
+                   help="random seed for all noise streams (default: the scenario's seed, else 1)")
     r.add_argument("--out", default=None, metavar="DIR",
-                   help="output directory (default: runs/<scenario>-<filter>-<seed>/)")
+                   help="output directory (default: runs/<scenario>-<filter>-<seed>/); the files an earlier run "
+                        "wrote there are removed first, other files are left alone")
     r.add_argument("--dtype", default="float64", choices=["float32", "float64"],
                    help="floating-point type of the filter kernels (default: float64)")
     r.add_argument("--realtime", action="store_true",
@@ -113,11 +131,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: auto)")
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
-    sub.add_parser("scenarios", help="list the built-in scenarios, one line each")
-    from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
 
-    add_info_commands(sub)
-
+def _add_profile(sub, filters: dict) -> None:
     pr = sub.add_parser("profile", help="time every task and latency stage of a run and check them against budgets",
                         description="Run a scenario (no telemetry socket) and report per-task host timing × target "
                                     "scale and end-to-end latency by stage. Exit 1 when a budget is broken.")
@@ -128,11 +143,14 @@ def build_parser() -> argparse.ArgumentParser:
                     help="emulated target: charge host time × K against budgets and the 1 ms frame (default: 1)")
     pr.add_argument("--out", default=None, metavar="DIR",
                     help="output directory (default: runs/profile-<scenario>-<filter>-<seed>/)")
-    pr.add_argument("--duration", type=_positive_float, default=60.0, metavar="S",
-                    help="simulated seconds (default: 60)")
-    pr.add_argument("--filter", default="eskf", choices=sorted(FILTERS), help="estimator (default: eskf)")
-    pr.add_argument("--seed", type=_seed, default=1, metavar="N", help="random seed (default: 1)")
+    pr.add_argument("--duration", type=_positive_float, default=None, metavar="S",
+                    help="simulated seconds (default: the scenario's own duration)")
+    pr.add_argument("--filter", default="eskf", choices=sorted(filters), help="estimator (default: eskf)")
+    pr.add_argument("--seed", type=_seed, default=None, metavar="N",
+                    help="random seed (default: the scenario's seed, else 1)")
 
+
+def _add_allan(sub) -> None:
     al = sub.add_parser("allan", help="Allan deviation of a sensor profile's IMU on a static truth (no JSBSim)",
                         description="Run the IMU model alone on a static truth, compute the Allan deviation with "
                                     "allantools and print noise density and bias instability vs the profile.")
@@ -144,23 +162,107 @@ def build_parser() -> argparse.ArgumentParser:
     al.add_argument("--seed", type=_seed, default=1, metavar="N", help="random seed (default: 1)")
     al.add_argument("--json", default=None, metavar="FILE", help="also write the figures and curves as JSON")
 
+
+def _add_bench(sub) -> None:
     b = sub.add_parser("bench", help="benchmarks against peer baselines, in one process",
-                       description="Time compiled kernels (after warm-up) against FilterPy, NumPy and ahrs baselines.")
-    b.add_argument("what", choices=["kernels", "links", "sim", "sitl"], help="what to benchmark")
-    b.add_argument("--json", default=None, metavar="FILE", help="also write the cases as JSON")
-    b.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+                       description="Benchmarks against peer baselines, in one process: "
+                                   + "; ".join(f"{k}: {h}" for k, (h, _) in BENCH_TARGETS.items())
+                                   + ". See `kfsitl bench TARGET --help`.")
+    targets = b.add_subparsers(dest="what", metavar="TARGET", parser_class=_Parser)
+    targets.required = True
+    for name, (short, long) in BENCH_TARGETS.items():
+        t = targets.add_parser(name, help=short, description=long)
+        t.add_argument("--json", default=None, metavar="FILE", help="also write the cases as JSON")
+        t.add_argument("--quick", action="store_true", help="fewer repetitions (smoke test)")
+
+
+def _version() -> str:
+    """``kfsitl X.Y.Z`` from the package metadata, with the git commit when this is a checkout."""
+    import subprocess
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("kfsitl")
+    except PackageNotFoundError:
+        v = "unknown (not installed)"
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=10"],
+                                capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit = ""
+    return f"kfsitl {v}" + (f" (git {commit})" if commit else "")
+
+
+class _VersionAction(argparse.Action):
+    """--version, computed only when asked (it runs git)."""
+
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        print(_version())
+        parser.exit(0)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from firmware_sim.estimator_task import FILTERS
+
+    p = _Parser(prog="kfsitl", description="SITL test bench for flight estimators "
+                                "(JSBSim plant → sensors → links → firmware scheduler → Numba filters).")
+    p.add_argument("--version", action=_VersionAction, help="print the version (and git commit) and exit")
+    sub = p.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
+    sub.required = True
+    _add_run(sub, FILTERS)
+    sub.add_parser("scenarios", help="list the built-in scenarios, one line each")
+    _add_profile(sub, FILTERS)
+    _add_allan(sub)
+    _add_bench(sub)
+    from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
+
+    add_info_commands(sub)
     return p
 
 
 def _prepare_out(path: Path) -> Path:
+    """tools.outputs.prepare_out_dir, its errors as UsageError (exit 2)."""
+    from tools.outputs import OutputPathError, prepare_out_dir
+
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / ".kfsitl-write-test"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        raise UsageError(f"cannot write to output directory {str(path)!r}: {e.strerror or e}") from None
-    return path
+        return prepare_out_dir(path)
+    except OutputPathError as e:
+        raise UsageError(str(e)) from None
+
+
+def _check_out_file(path: str | None, flag: str) -> None:
+    from tools.outputs import OutputPathError, check_out_file
+
+    try:
+        check_out_file(path, flag)
+    except OutputPathError as e:
+        raise UsageError(str(e)) from None
+
+
+def _mavlink_url(text: str) -> str | None:
+    """``--mavlink-out`` checked as MavlinkOut will use it: the syntax, then that the host resolves.
+
+    Returns the URL, or None for ``none``; a bad one is a UsageError before any work starts.
+    """
+    import socket
+
+    from links.mavlink_out import MavlinkUrlError, parse_mavlink_url
+
+    if text.strip().lower() == "none":
+        return None
+    try:
+        host, port = parse_mavlink_url(text)
+    except MavlinkUrlError as e:
+        raise UsageError(str(e)) from None
+    try:
+        socket.getaddrinfo(host, port, socket.AF_INET, socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise UsageError(f"bad --mavlink-out {text!r}: cannot resolve host {host!r} ({e})") from None
+    return text
 
 
 def _zenoh_settings(args) -> dict:
@@ -197,55 +299,60 @@ def _gcs_settings(args) -> dict:
     return out
 
 
+def _check_smooth(args, sc: dict) -> None:
+    if not args.smooth:
+        return
+    from tools.smooth import MAX_SMOOTH_S
+
+    if args.filter not in ("eskf", "eskf15"):
+        raise UsageError(f"--smooth needs --filter eskf or eskf15 (the RTS replays the ESKF), not {args.filter}")
+    if float(args.duration if args.duration is not None else sc["duration_s"]) > MAX_SMOOTH_S:
+        raise UsageError(f"--smooth keeps the filter history in memory: runs up to {MAX_SMOOTH_S:g} s")
+
+
 def cmd_run(args) -> int:
     wall_start = time.perf_counter()
-    from hil.scenario import ScenarioError, load_scenario
-    from links.mavlink_out import MavlinkUrlError, parse_mavlink_url
+    from hil.scenario import ScenarioError, load_scenario, resolve_seed
+    from links.mavlink_out import MavlinkUrlError
 
+    # everything that can fail on the user's input is checked before the out dir is touched
     try:
         sc = load_scenario(args.scenario)
     except ScenarioError as e:
         raise UsageError(str(e)) from None
-    url = None if args.mavlink_out.lower() == "none" else args.mavlink_out
-    if url is not None:
-        try:
-            parse_mavlink_url(url)
-        except MavlinkUrlError as e:
-            raise UsageError(str(e)) from None
+    seed, seed_source = resolve_seed(sc, args.seed)
+    url = _mavlink_url(args.mavlink_out)
     zenoh = _zenoh_settings(args)
     gcs = _gcs_settings(args)
-    out = Path(args.out) if args.out else Path("runs") / f"{sc['name']}-{args.filter}-{args.seed}"
-    out = _prepare_out(out)
+    _check_smooth(args, sc)
+    out = _prepare_out(Path(args.out) if args.out else Path("runs") / f"{sc['name']}-{args.filter}-{seed}")
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
+    from tools.interrupt import StopOnCtrlC
     from tools.report import write_outputs
 
     def progress(frac: float) -> None:
         print(f"\r  simulating... {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
 
-    cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=args.seed,
+    ctrl_c = StopOnCtrlC()
+    cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
                     duration_s=args.duration, out_dir=out, realtime=args.realtime, mavlink_out=url,
                     quiet=args.quiet, progress=None if args.quiet or not sys.stderr.isatty() else progress,
                     budgets=load_budgets(), links=args.links, smooth=args.smooth, plant=args.plant,
-                    px4_sim=args.px4_sim,
+                    px4_sim=args.px4_sim, stop=ctrl_c.requested,
                     **zenoh, **gcs)
-    if args.smooth:
-        from tools.smooth import MAX_SMOOTH_S
-
-        if args.filter not in ("eskf", "eskf15"):
-            raise UsageError(f"--smooth needs --filter eskf or eskf15 (the RTS replays the ESKF), not {args.filter}")
-        if float(args.duration if args.duration is not None else sc["duration_s"]) > MAX_SMOOTH_S:
-            raise UsageError(f"--smooth keeps the filter history in memory: runs up to {MAX_SMOOTH_S:g} s")
     if not args.quiet:
-        print(f"kfsitl run: scenario {sc['name']}, filter {args.filter} ({args.dtype}), seed {args.seed}, "
-              f"out {out}", flush=True)
+        mapping = args.links or (sc.get("links") or {}).get("mapping", "default")
+        print(f"kfsitl run: scenario {sc['name']}, filter {args.filter} ({args.dtype}), seed {seed} ({seed_source}), "
+              f"links {mapping}, sensor profile {sc['sensor_profile']}, out {out}", flush=True)
     from links.hil_mapping import LinkSetupError
     from links.zenoh_link import ZenohError
 
     try:
-        res = run(cfg)
-    except (ZenohError, LinkSetupError) as e:
+        with ctrl_c:
+            res = run(cfg)
+    except (ZenohError, LinkSetupError, ScenarioError, MavlinkUrlError) as e:
         raise UsageError(str(e)) from None
     if cfg.progress is not None:
         print(file=sys.stderr)
@@ -256,12 +363,16 @@ def cmd_run(args) -> int:
             res.raw["smoothed"] = smooth_run(res)
         except ValueError as e:
             raise UsageError(f"--smooth: {e}") from None
-    rep = write_outputs(res, out, wall_start)
+    rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=ctrl_c.stopped)
     if not args.quiet:
         print_summary(rep, out)
         note = (rep.get("links", {}).get("zenoh") or {}).get("note")
         if note:
             print(f"kfsitl: note: zenoh: {note}", file=sys.stderr)
+    if ctrl_c.stopped:
+        print(f"kfsitl: interrupted: {rep['duration_s']:.1f} s simulated; the outputs in {out}/ cover that part",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -272,17 +383,27 @@ def _f(v, fmt="{:.2f}") -> str:
 def print_summary(rep: dict, out: Path) -> None:
     a, p = rep["attitude_rmse_deg"], rep["position_rmse_m"]
     est = rep["timing_us"].get("estimator", {})
-    print(f"  simulated {rep['duration_s']:.1f} s, scored after {rep['convergence_s']:.1f} s")
-    print(f"  attitude RMSE   roll {_f(a['roll'], '{:.3f}')}°  pitch {_f(a['pitch'], '{:.3f}')}°  "
-          f"yaw {_f(a['yaw'], '{:.3f}')}°")
-    print(f"  position RMSE   horizontal {_f(p['horizontal'])} m  vertical {_f(p['down'])} m")
-    if "smoothed_attitude_rmse_deg" in rep:
-        sa, sp = rep["smoothed_attitude_rmse_deg"], rep["smoothed_position_rmse_m"]
-        print(f"  smoothed (RTS)  roll {_f(sa['roll'], '{:.3f}')}°  pitch {_f(sa['pitch'], '{:.3f}')}°  "
-              f"yaw {_f(sa['yaw'], '{:.3f}')}°  horizontal {_f(sp['horizontal'])} m  vertical {_f(sp['down'])} m")
+    print(f"  simulated {rep['duration_s']:.1f} s" + (" (interrupted)" if rep.get("interrupted") else ""))
+    if rep["scored_samples"]:
+        w = rep["scored_window_s"]
+        print(f"  scored {rep['scored_samples']} samples (10 ms rows) over {w[0]:.2f}–{w[1]:.2f} s, "
+              f"after convergence_s = {rep['convergence_s']:g} s")
+        print(f"  attitude RMSE   roll {_f(a['roll'], '{:.3f}')}°  pitch {_f(a['pitch'], '{:.3f}')}°  "
+              f"yaw {_f(a['yaw'], '{:.3f}')}°")
+        print(f"  position RMSE   horizontal {_f(p['horizontal'])} m  vertical {_f(p['down'])} m")
+        if "smoothed_attitude_rmse_deg" in rep:
+            sa, sp = rep["smoothed_attitude_rmse_deg"], rep["smoothed_position_rmse_m"]
+            print(f"  smoothed (RTS)  roll {_f(sa['roll'], '{:.3f}')}°  pitch {_f(sa['pitch'], '{:.3f}')}°  "
+                  f"yaw {_f(sa['yaw'], '{:.3f}')}°  horizontal {_f(sp['horizontal'])} m  "
+                  f"vertical {_f(sp['down'])} m")
+    else:
+        print(f"  not scored: {rep['score_note']}")
     print(f"  real-time factor {_f(rep['realtime_factor'], '{:.1f}')}×  (start-up {rep['startup_s']:.1f} s)")
     print(f"  estimator step  p50 {_f(est.get('p50'), '{:.1f}')} µs  p99 {_f(est.get('p99'), '{:.1f}')} µs")
-    print(f"  outputs in {out}/ (report.json, estimate.csv, truth.csv, telemetry.tlog)")
+    from tools.outputs import kfsitl_files
+
+    written = [name for name in kfsitl_files() if (out / name).is_file()]   # the folder was cleaned first
+    print(f"  outputs in {out}/ ({', '.join(written)})")
 
 
 def cmd_scenarios(args) -> int:
@@ -310,6 +431,8 @@ def main(argv=None) -> int:
             from tools.profile import cmd_profile
 
             return cmd_profile(args, UsageError, _prepare_out)
+        if args.cmd in ("allan", "bench"):
+            _check_out_file(args.json, "--json")
         if args.cmd == "allan":
             from tools.allan_cli import AllanInputError, run_allan
 
@@ -338,7 +461,7 @@ def main(argv=None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("kfsitl: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
     return 0
 
 
