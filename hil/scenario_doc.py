@@ -51,10 +51,10 @@ _TOP = {
                               "F450: JSBSim quadcopter flown by our cascaded controller; static: at rest on the "
                               "ground, constant truth, no JSBSim"),
     "duration_s": ("s", REQUIRED, "simulated seconds (`kfsitl run --duration` overrides)"),
-    "seed": ("", "1", "seed of every random stream (noise, turn-on biases, links, faults); "
+    "seed": ("", str(_scenario.DEFAULT_SEED), "seed of every random stream (noise, turn-on biases, links, faults); "
                       "precedence: `--seed`, else this key, else 1"),
     "sensor_profile": ("", '"default"', "a profile in hil/profiles/ (`kfsitl sensor-profiles`) or a path to a "
-                                        "profile .toml; an unknown name is an error when the run starts"),
+                                        "profile .toml; an unknown name is an error when the scenario is loaded"),
     "convergence_s": ("s", "5.0", "scoring starts here: RMSE and NEES use the samples at t >= convergence_s"),
     "home.lat_deg": ("deg", REQUIRED, "geodetic latitude of home (north positive)"),
     "home.lon_deg": ("deg", REQUIRED, "geodetic longitude of home (east positive)"),

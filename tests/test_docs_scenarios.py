@@ -138,7 +138,12 @@ def test_numeric_key_accepted_on_its_documented_range_and_rejected_outside(tmp_p
 @pytest.mark.parametrize("row", STRINGS, ids=[r["path"] for r in STRINGS])
 def test_string_key_accepts_its_documented_values(tmp_path, row):
     vehicles = hs.VEHICLES if row["path"] == "vehicle" else ("c172x",)
-    for value in row["allowed"] or ["anything"]:
+    # a free string, but for sensor_profile, which must name a known profile (or a profile file)
+    free = ["pixhawk6x_like"] if row["path"] == "sensor_profile" else ["anything"]
+    if row["path"] == "sensor_profile":
+        with pytest.raises(hs.ScenarioError, match="unknown sensor profile 'anything'"):
+            _load(tmp_path, _with("c172x", row["path"], "anything"))
+    for value in row["allowed"] or free:
         if row["path"] == "vehicle":
             _load(tmp_path, copy.deepcopy(BASE[value]))
         else:
@@ -183,8 +188,11 @@ def test_documented_required_keys_are_required(tmp_path):
 def test_documented_defaults_are_the_ones_the_loaders_fill_in(tmp_path):
     rows = {r["path"]: r for r in sd.scenario_keys()}
     sc = _load(tmp_path, copy.deepcopy(BASE["c172x"]))
-    for key in ("seed", "sensor_profile", "convergence_s"):
+    for key in ("sensor_profile", "convergence_s"):
         assert rows[key]["default"].strip('"') == str(sc[key]), key
+    # the seed is not filled in by the loader: resolve_seed applies --seed, else the file's, else the default
+    assert "seed" not in sc
+    assert hs.resolve_seed(sc, None) == (int(rows["seed"]["default"]), "default")
     chan = ChannelConfig()
     for path, row in rows.items():
         if path.startswith("links.hil."):
