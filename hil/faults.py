@@ -182,6 +182,9 @@ def _parse(i: int, d) -> Fault:
     for k in d:
         if k not in allowed:
             raise ValueError(f"{where}: unknown key {k!r} (allowed: {', '.join(sorted(allowed))})")
+    if kind == "nan_burst" and sensor != "imu" and d.get("channel", "both") != "both":
+        # only the IMU has gyro and accel channels: anything else would silently do nothing
+        raise ValueError(f"{where}: 'channel' = {d['channel']!r} applies to the imu only (mag, baro, gnss: both)")
     for k in ("t_start_s", "t_end_s"):
         if k not in d:
             raise ValueError(f"{where}: missing key {k!r} (a time in s, in [0, {T_MAX_S:g}])")

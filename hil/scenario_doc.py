@@ -204,8 +204,7 @@ _FAULT_KEY_NOTES = {
     "sensor": ("", "the sensor the fault acts on (implied when the kind allows only one)"),
     "t_start_s": ("s", "start of the window: a sample at t is affected when t_start_s <= t < t_end_s"),
     "t_end_s": ("s", "end of the window (exclusive), > t_start_s"),
-    "channel": ("", "which IMU channel turns NaN; on mag, baro and gnss only both has an effect (gyro or accel is "
-                    "accepted there and does nothing)"),
+    "channel": ("", "which IMU channel turns NaN; on mag, baro and gnss only both (the default) is accepted"),
     "probability": ("probability", "share of the window's samples that get the spike"),
     "fix_type": ("", "GNSS fix type reported in the window (0 no fix, 1 dead reckoning, 2 2-D)"),
     "num_sats": ("", "satellite count reported in the window"),

@@ -244,3 +244,15 @@ def test_faults_on_a_datasheet_profile_respect_quantisation(truth):
     lsb = 0.06097561 * DEG                  # ICM-42688-P: 16.4 LSB/dps
     assert np.allclose(g / lsb, np.round(g / lsb), atol=1e-6)
     assert math.isfinite(g.sum())
+
+
+@pytest.mark.parametrize("sensor", ["mag", "baro", "gnss"])
+def test_nan_burst_channel_is_for_the_imu_only(sensor):
+    """A gyro/accel channel on a sensor without one would silently do nothing: it is rejected."""
+    from hil.faults import FaultSchedule
+
+    base = {"kind": "nan_burst", "sensor": sensor, "t_start_s": 1.0, "t_end_s": 2.0}
+    assert len(FaultSchedule.from_config([base | {"channel": "both"}])) == 1
+    for ch in ("gyro", "accel"):
+        with pytest.raises(ValueError, match="applies to the imu only"):
+            FaultSchedule.from_config([base | {"channel": ch}])
