@@ -73,6 +73,11 @@ class EskfConfig:
     iekf_mode: str = "armijo"
     iekf_lm_tau: float = 1e-3
     max_imu_dt_us: int = 50_000
+    # aiding control (aid_control.py, as EKF2): after this long of GNSS gate rejections the position
+    # and velocity are reset to the fix; after this long of magnetometer rejections its fusion falls
+    # back (3-D → heading → none). ≤ 0 turns the control off.
+    gnss_reset_timeout_s: float = 5.0
+    mag_fault_timeout_s: float = 5.0
     imu_buffer: int = 512
     meas_queue: int = 64
     # initial 1-σ uncertainty
@@ -191,6 +196,8 @@ class Eskf(NavStateViews):
         p[PRM["iekf_tol"]] = c.iekf_tol
         p[PRM["iekf_mode"]] = IEKF_MODES[c.iekf_mode]
         p[PRM["iekf_lm_tau"]] = c.iekf_lm_tau
+        self.iv[IV["gnss_reset_timeout_us"]] = max(int(round(c.gnss_reset_timeout_s * 1e6)), 0)
+        self.iv[IV["mag_fault_timeout_us"]] = max(int(round(c.mag_fault_timeout_s * 1e6)), 0)
 
     def set_mag_reference(self, m_ned_gauss) -> None:
         self.prm[PRM["mag_n_x"]:PRM["mag_n_x"] + 3] = m_ned_gauss

@@ -24,6 +24,7 @@ sample otherwise.
 import numpy as np
 from numba import njit
 
+from .aid_control import aid_start, gnss_control, is_gnss, mag_control, mag_fallback_fuse
 from .iekf_kernels import fuse_plain, iekf_applies, iekf_fuse, it_rows
 from .kernel_common import (
     add_bias_noise,
@@ -51,6 +52,7 @@ from .params import (
     IV_DECIM,
     IV_DELAY,
     IV_INIT,
+    IV_MAG_MODE,
     IV_MAX_DT,
     IV_MEAS_BAD,
     IV_MEAS_FULL,
@@ -424,6 +426,24 @@ def _repropagate(x, xo, lay, prm, iv, imu_t, imu_d):
 
 
 @njit(cache=True)
+def _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, kind, t_us, z, r, var_min, var_max):
+    """``fuse_one`` under the aiding control of aid_control.py: the magnetometer in its current
+    mode, and the continue / reset / fallback decision after a GNSS or magnetometer attempt."""
+    HP, Kt, Bt, S, G, Hc, R, u, y = _work_views(wk)
+    if kind == MEAS_MAG and iv[IV_MAG_MODE] != 0:
+        code = mag_fallback_fuse(x, P, prm, lay, st, iv, hcols, t_us, z, r, prm[PRM_GATE0 + kind], var_min,
+                                 var_max, HP, Kt, Bt, S, G, Hc, R, u, y, Pw[0])
+        if code != -1:
+            return code
+    code = fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max)
+    if is_gnss(kind):
+        gnss_control(x, P, prm, lay, iv, kind, t_us, z, r, code, y, Hc, hcols, R)
+    elif kind == MEAS_MAG:
+        mag_control(iv, kind, t_us, code)
+    return code
+
+
+@njit(cache=True)
 def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, var_min, var_max, t):
     """Fuse every queued measurement with sample time ≤ t, oldest first; returns how many."""
     n = 0
@@ -433,8 +453,8 @@ def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols
             iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
             break
         _flush_cov(x, P, Pw, lay, prm, iv, acc)
-        fuse_one(x, P, Pw, prm, lay, st, wk, hcols, mq_k[best], mq_t[best], mq_z[best], mq_r[best],
-                 var_min, var_max)
+        _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, mq_k[best], mq_t[best], mq_z[best], mq_r[best],
+                         var_min, var_max)
         mq_k[best] = -1
         iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
         n += 1
@@ -576,6 +596,7 @@ def eskf_start(x, xo, P, prm, lay, iv, imu_t, imu_d, mq_t, mq_k, t_us):
     iv[IV_INIT] = 1
     iv[IV_COV_N] = 0
     iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
+    aid_start(iv, t_us)
     _repropagate(x, xo, lay, prm, iv, imu_t, imu_d)
 
 

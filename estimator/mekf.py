@@ -33,7 +33,9 @@ from .status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS
 
 DEG = np.pi / 180.0
 MEKF_KINDS = ("mag", "heading", "gravity")
-_ESKF_ONLY = ("n_imu_overflow", "n_cov_predict")     # shared int slots the MEKF does not use
+# shared int slots the MEKF does not use (it has no aiding control: aid_control.py)
+_ESKF_ONLY = ("n_imu_overflow", "n_cov_predict", "n_pos_reset", "n_vel_reset", "n_mag_heading", "n_mag_off",
+              "n_mag_3d")
 
 
 @dataclass

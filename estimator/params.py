@@ -90,6 +90,21 @@ INT_NAMES = (
     "max_dt_us",
     "n_cov_predict",
     "meas_queue_min_us",  # earliest sample time in the measurement queue (int64 max if empty)
+    # aiding control (aid_control.py, EKF2's control_status): timeouts (0 = off), the last time
+    # each aid source fused or was reset (horizon sample times), the magnetometer's fusion mode,
+    # and the resets and fallbacks counted
+    "gnss_reset_timeout_us",  # sustained GNSS rejection before position / velocity reset to the fix
+    "mag_fault_timeout_us",   # sustained magnetometer rejection before the next fallback mode
+    "t_pos_aid_us",      # horizontal position fused or reset (EKF2 _time_last_hor_pos_fuse)
+    "t_vel_aid_us",      # velocity fused or reset
+    "t_mag_aid_us",      # magnetometer fused in its current mode, or mode changed
+    "mag_mode",          # 0: 3-D field, 1: magnetic heading only, 2: not fused (mag fault)
+    "t_aid_reset_us",    # sample time of the newest reset or fallback
+    "n_pos_reset",       # horizontal position reset to a GNSS fix
+    "n_vel_reset",       # velocity reset to a GNSS fix
+    "n_mag_heading",     # 3-D magnetometer fusion fell back to heading only
+    "n_mag_off",         # heading fusion fell back to none (mag fault)
+    "n_mag_3d",          # returned to 3-D fusion after a fallback (its innovation passed the gate)
 )
 IV = {name: i for i, name in enumerate(INT_NAMES)}
 N_INTS = len(INT_NAMES)
@@ -111,6 +126,18 @@ IV_MEAS_BAD = IV["n_meas_bad"]
 IV_MAX_DT = IV["max_dt_us"]
 IV_N_COVP = IV["n_cov_predict"]
 IV_MQ_MIN = IV["meas_queue_min_us"]
+IV_GNSS_RESET_TO = IV["gnss_reset_timeout_us"]
+IV_MAG_FAULT_TO = IV["mag_fault_timeout_us"]
+IV_T_POS_AID = IV["t_pos_aid_us"]
+IV_T_VEL_AID = IV["t_vel_aid_us"]
+IV_T_MAG_AID = IV["t_mag_aid_us"]
+IV_MAG_MODE = IV["mag_mode"]
+IV_T_AID_RESET = IV["t_aid_reset_us"]
+IV_N_POS_RESET = IV["n_pos_reset"]
+IV_N_VEL_RESET = IV["n_vel_reset"]
+IV_N_MAG_HDG = IV["n_mag_heading"]
+IV_N_MAG_OFF = IV["n_mag_off"]
+IV_N_MAG_3D = IV["n_mag_3d"]
 
 
 def new_params(dtype) -> np.ndarray:

@@ -67,8 +67,11 @@ class EstimatorTask:
         self.filter = make_filter(filter_name, dtype, cfg)
         self.filter_name = filter_name
         self.attitude_only = filter_name in ATTITUDE_ONLY
-        # an AHRS without hard-iron states must treat the uncalibrated hard iron as noise
-        self.mag_var = cfg.mag_noise_gauss ** 2 + (cfg.sigma0_mag_bias_gauss ** 2 if self.attitude_only else 0.0)
+        # a filter without hard-iron states (the MEKF AHRS, the 15-state ESKF) must treat the
+        # uncalibrated hard iron as noise: with R = σ_noise² alone its innovations are ~4× too large
+        # (eskf15 on cruise: mean NIS 14.8 for dof 3) and the gate and the attitude fight over it
+        self.mag_var = cfg.mag_noise_gauss ** 2 + (0.0 if self.filter.layout.has("mag_bias")
+                                                  else cfg.sigma0_mag_bias_gauss ** 2)
         # ... and as a heading error: σ_ψ = √mag_var / B_horizontal (rad)
         self.heading_var = self.mag_var / (cfg.mag_ned_gauss[0] ** 2 + cfg.mag_ned_gauss[1] ** 2)
         self._t_mag_us = None

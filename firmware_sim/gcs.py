@@ -71,6 +71,7 @@ class Gcs:
         self.component_id = mav_out.component_id
         self._param_queue: list[int] = []
         self._n_transitions = 0
+        self._n_aid_events = 0
         self._flags = 0
         self._gnss_seen = False
         self.statustexts: list[tuple[int, int, str]] = []   # (t_us, severity, text), for report and tests
@@ -98,6 +99,7 @@ class Gcs:
                 self._send_param(t_us, i)
             del self._param_queue[:n]
         self._events(t_us)
+        self._aid_events(t_us)
 
     def handle(self, msg, t_us: int) -> None:
         """Answer one decoded inbound message."""
@@ -243,6 +245,14 @@ class Gcs:
                 if rose & bit:
                     self.statustext(t_us, mavlink2.MAV_SEVERITY_ERROR, f"EKF: numeric fault {name}")
         self._n_transitions = len(h.transitions)
+
+    def _aid_events(self, t_us: int) -> None:
+        """Each new aiding reset / fallback event of the health monitor as one STATUSTEXT."""
+        h = self.health
+        if h is not None and len(h.events) > self._n_aid_events:
+            for _t_ev, severity, text in h.events[self._n_aid_events:]:
+                self.statustext(t_us, severity, text)
+            self._n_aid_events = len(h.events)
 
     def report(self) -> dict:
         return {**self.stats, "peers": sorted(list(p) for p in self.peers),

@@ -32,7 +32,21 @@ NUMERIC_COV_NOT_PD = 1 << 17          # P lost positive definiteness
 NUMERIC_Q_NORM = 1 << 18              # |‖q‖ − 1| too large
 NUMERIC_FLAGS = {"nonfinite_input": NUMERIC_NONFINITE_INPUT, "cov_not_pd": NUMERIC_COV_NOT_PD,
                  "quat_norm": NUMERIC_Q_NORM}
-ALL_FLAGS = {**MAV_FLAGS, **NUMERIC_FLAGS}
+# aiding-control bits (estimator/aid_control.py, EKF2's control_status mag_hdg / mag_fault)
+AID_MAG_HEADING_ONLY = 1 << 19        # the magnetometer is fused as a heading only
+AID_MAG_FAULT = 1 << 20               # the magnetometer is not fused
+AID_FLAGS = {"mag_heading_only": AID_MAG_HEADING_ONLY, "mag_fault": AID_MAG_FAULT}
+ALL_FLAGS = {**MAV_FLAGS, **NUMERIC_FLAGS, **AID_FLAGS}
+# MAV_SEVERITY (common.xml) of the events below
+SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_INFO = 3, 4, 6
+# filter counter → (health counter, severity, STATUSTEXT of the event, at most 50 characters)
+AID_EVENTS = {
+    "n_pos_reset": ("gnss_pos_resets", SEVERITY_WARNING, "EKF: GNSS rejected, position reset to fix"),
+    "n_vel_reset": ("gnss_vel_resets", SEVERITY_WARNING, "EKF: GNSS rejected, velocity reset to fix"),
+    "n_mag_heading": ("mag_heading_fallbacks", SEVERITY_WARNING, "EKF: mag 3D rejected, heading only"),
+    "n_mag_off": ("mag_faults", SEVERITY_ERROR, "EKF: mag fault, magnetometer not fused"),
+    "n_mag_3d": ("mag_3d_resumed", SEVERITY_INFO, "EKF: mag 3D fusion resumed"),
+}
 
 
 def flag_names(bits: int) -> list[str]:
@@ -46,9 +60,12 @@ class Health:
         self.timeout_us = timeout_us
         self.flags = 0
         self.transitions: list[tuple[int, int]] = []
-        self.counters = {"numeric_faults": 0, "gnss_glitches": 0}
+        self.counters = {"numeric_faults": 0, "gnss_glitches": 0, **{c: 0 for c, _s, _t in AID_EVENTS.values()}}
+        # (t_us, MAV_SEVERITY, text) of every aiding reset or fallback, in order: sent as STATUSTEXT
+        self.events: list[tuple[int, int, str]] = []
         self._nonfinite_seen = 0
         self._gnss_rejected_seen = 0
+        self._mag_bits = 0
 
     def evaluate(self, t_us: int, est) -> int:
         f = est.filter
@@ -73,6 +90,7 @@ class Health:
                     bits |= ESTIMATOR_GPS_GLITCH
                     self.counters["gnss_glitches"] += rej - self._gnss_rejected_seen
                     self._gnss_rejected_seen = rej
+            bits |= self._aid_events(t_us, f.counters())
         nonfinite = int(np.sum(f.status["n_nonfinite"])) + est.n_imu_rejected
         if nonfinite > self._nonfinite_seen:
             bits |= NUMERIC_NONFINITE_INPUT
@@ -87,6 +105,23 @@ class Health:
             self.flags = bits
         return bits
 
+    def _aid_events(self, t_us: int, n: dict) -> int:
+        """Count the filter's new resets and fallbacks (its ``n_*`` counters of aid_control.py), log
+        each as an event, and return the magnetometer's mode bits (AID_FLAGS)."""
+        for name, (counter, severity, text) in AID_EVENTS.items():
+            new = n.get(name, 0) - self.counters[counter]
+            if new > 0:
+                self.counters[counter] += new
+                self.events.extend([(int(t_us), severity, text)] * new)
+                if name == "n_mag_heading":
+                    self._mag_bits = AID_MAG_HEADING_ONLY
+                elif name == "n_mag_off":
+                    self._mag_bits = AID_MAG_FAULT
+                else:
+                    self._mag_bits = 0 if name == "n_mag_3d" else self._mag_bits
+        return self._mag_bits
+
     def report(self) -> dict:
         return {"flags": flag_names(self.flags), "flags_bits": self.flags, "counters": dict(self.counters),
-                "transitions": [{"t_us": t, "flags": flag_names(b)} for t, b in self.transitions]}
+                "transitions": [{"t_us": t, "flags": flag_names(b)} for t, b in self.transitions],
+                "events": [{"t_us": t, "severity": s, "text": x} for t, s, x in self.events]}
