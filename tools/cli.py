@@ -279,6 +279,8 @@ def print_summary(rep: dict, out: Path) -> None:
               f"yaw {_f(sa['yaw'], '{:.3f}')}°  horizontal {_f(sp['horizontal'])} m  vertical {_f(sp['down'])} m")
     print(f"  real-time factor {_f(rep['realtime_factor'], '{:.1f}')}×  (start-up {rep['startup_s']:.1f} s)")
     print(f"  estimator step  p50 {_f(est.get('p50'), '{:.1f}')} µs  p99 {_f(est.get('p99'), '{:.1f}')} µs")
+    for w in rep.get("warnings", ()):
+        print(f"  warning: {w}")
     print(f"  outputs in {out}/ (report.json, estimate.csv, truth.csv, telemetry.tlog)")
 
 

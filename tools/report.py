@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tools.verdict import run_warnings
+
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
               "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps"]
 EST_COLS = TRUTH_COLS + ["sigma_roll_deg", "sigma_pitch_deg", "sigma_yaw_deg", "sigma_pn_m", "sigma_pe_m", "sigma_pd_m"]
@@ -145,6 +147,7 @@ def build_report(res) -> dict:
     rep["telemetry"] = res.telemetry
     rep["numeric"] = res.numeric
     rep["health"] = res.health
+    rep["warnings"] = run_warnings(rep)
     return rep
 
 
