@@ -38,8 +38,12 @@ def test_fault_scenarios_are_survived_and_counted(tmp_path, name):
         assert back and 45e6 <= back[0] < 47e6
         assert "pos_horiz_abs" in rep["health"]["flags"]
     else:
-        # every magnetometer sample of the 10 s window at 50 Hz is gated, none outside it
-        assert fus["mag"]["rejected"] == 500
+        # every magnetometer sample of the 10 s window at 50 Hz is gated, none outside it: in 3-D for
+        # 5 s, then (aiding control, estimator/aid_control.py) as a heading, until the 3-D field
+        # passes again when the disturbance ends
+        assert fus["mag"]["rejected"] + fus["heading"]["rejected"] == 500 and fus["heading"]["fused"] == 0
+        c = rep["health"]["counters"]
+        assert c["mag_heading_fallbacks"] == 1 and c["mag_3d_resumed"] == 1 and c["mag_faults"] == 0
     assert rep["attitude_rmse_deg"]["roll"] < 1.0 and rep["attitude_rmse_deg"]["yaw"] < 2.0
 
 
