@@ -400,6 +400,8 @@ def print_summary(rep: dict, out: Path) -> None:
         print(f"  not scored: {rep['score_note']}")
     print(f"  real-time factor {_f(rep['realtime_factor'], '{:.1f}')}×  (start-up {rep['startup_s']:.1f} s)")
     print(f"  estimator step  p50 {_f(est.get('p50'), '{:.1f}')} µs  p99 {_f(est.get('p99'), '{:.1f}')} µs")
+    for w in rep["warnings"]:
+        print(f"  warning: {w}")
     from tools.outputs import kfsitl_files
 
     written = [name for name in kfsitl_files() if (out / name).is_file()]   # the folder was cleaned first

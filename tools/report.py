@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tools.verdict import run_warnings
+
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
               "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps"]
 # every file a run writes into its out dir (this module, hil/run.py: telemetry.tlog and params.txt);
@@ -172,6 +174,7 @@ def build_report(res, seed_source: str = "default", interrupted: bool = False) -
     rep["telemetry"] = res.telemetry
     rep["numeric"] = res.numeric
     rep["health"] = res.health
+    rep["warnings"] = run_warnings(rep)
     return rep
 
 
