@@ -22,8 +22,9 @@ Protocol choices (documented for ground-station authors)
     * FILE_TRANSFER_PROTOCOL: answered at once by ``ftp.answer`` (no file system: Nak FileNotFound for
       ``@PARAM/param.pck`` and every other path), so a station that tries MAVFTP first falls back to the
       parameter protocol without a timeout.
-    * STATUSTEXT events come from health transitions only (alignment, GNSS lost / regained, GNSS glitch,
-      numeric faults), so they are deterministic in lockstep.
+    * STATUSTEXT events come from health transitions and events only (alignment, GNSS lost / regained,
+      GNSS glitch, numeric faults, a stale or timed-out sensor, aiding resets and fallbacks), so they are
+      deterministic in lockstep.
 
 Inbound messages make a run non-deterministic by nature (the peer decides what and when); without a
 peer nothing arrives and the lockstep output is byte-identical.
@@ -41,6 +42,8 @@ from .health import (
     ESTIMATOR_GPS_GLITCH,
     ESTIMATOR_POS_HORIZ_ABS,
     NUMERIC_FLAGS,
+    SENSOR_STALE,
+    SENSOR_TIMEOUT,
 )
 from .mav_params import MAV_PARAM_TYPE_REAL32, ParamError
 
@@ -256,6 +259,14 @@ class Gcs:
             for name, bit in NUMERIC_FLAGS.items():
                 if rose & bit:
                     self.statustext(t_us, mavlink2.MAV_SEVERITY_ERROR, f"EKF: numeric fault {name}")
+            for kind, bit in SENSOR_STALE.items():
+                if rose & bit:
+                    self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"{kind}: stale (stuck value), not fused")
+                elif fell & bit:
+                    self.statustext(t_us, mavlink2.MAV_SEVERITY_INFO, f"{kind}: fresh again, fused")
+            for kind, bit in SENSOR_TIMEOUT.items():
+                if rose & bit:
+                    self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"{kind}: no data for over 1 s")
         self._n_transitions = len(h.transitions)
 
     def _aid_events(self, t_us: int) -> None:

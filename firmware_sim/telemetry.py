@@ -64,10 +64,13 @@ from links.mavlink_fast import FrameEncoder
 
 from .battery import BatteryModel
 from .health import (
+    AID_MAG_FAULT,
     ESTIMATOR_ATTITUDE,
     ESTIMATOR_GPS_GLITCH,
     ESTIMATOR_POS_HORIZ_ABS,
     NUMERIC_FLAGS,
+    SENSOR_STALE,
+    SENSOR_TIMEOUT,
 )
 from .land_detector import LandDetector, config_for
 
@@ -115,6 +118,10 @@ _SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SEN
             | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
 _NOT_PRESENT_HEALTHY = mavlink2.MAV_SYS_STATUS_GEOFENCE     # absent, so never failed (see the docstring)
 _NUMERIC_BITS = sum(NUMERIC_FLAGS.values())
+# SYS_STATUS health bit of each validated sensor, cleared while it is stale or timed out (firmware_sim/data_validator.py)
+_SENSOR_HEALTH_BIT = {"mag": mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG,
+                      "baro": mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
+                      "gnss": mavlink2.MAV_SYS_STATUS_SENSOR_GPS}
 
 
 def euler_zyx(q) -> tuple[float, float, float]:
@@ -499,6 +506,11 @@ class TelemetryTask:
             health &= ~mavlink2.MAV_SYS_STATUS_AHRS
         if not flags & ESTIMATOR_POS_HORIZ_ABS and not self.est.attitude_only:
             health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_GPS
+        for kind, bit in _SENSOR_HEALTH_BIT.items():
+            if flags & (SENSOR_STALE[kind] | SENSOR_TIMEOUT[kind]):
+                health &= ~bit
+        if flags & AID_MAG_FAULT:           # the filter no longer fuses the magnetometer
+            health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG
         bat = self.battery.state(t_us)
         if bat["remaining"] <= 0.15:
             health &= ~mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+from pymavlink import mavutil
 
 from tests.conftest import kfsitl
 
@@ -134,6 +135,18 @@ def test_frozen_magnetometer_is_stale_within_1s_not_fused_and_leaves_yaw_alone(t
     assert rep0["health"]["sensors"]["mag"]["not_fused"] == 0
     for sensor in ("baro", "gnss"):
         assert rep1["health"]["sensors"][sensor]["stale_events"] == 0
+    # the ground station hears it: one STATUSTEXT each way, and SYS_STATUS drops the mag's health bit
+    texts = [(e["t_us"], e["text"]) for e in rep1["telemetry"]["gcs"]["statustext"] if e["text"].startswith("mag:")]
+    assert [x for _, x in texts] == ["mag: stale (stuck value), not fused", "mag: fresh again, fused"]
+    assert t_stale <= texts[0][0] <= t_stale + 100_000 and t_fresh <= texts[1][0] <= t_fresh + 100_000
+    mag_bit = mavutil.mavlink.MAV_SYS_STATUS_SENSOR_3D_MAG
+    log = mavutil.mavlink_connection(str(tmp_path / "frozen_mag" / "telemetry.tlog"))
+    healthy = []
+    while (m := log.recv_match(type="SYS_STATUS")) is not None:
+        healthy.append((round(m._timestamp * 1e6), bool(m.onboard_control_sensors_health & mag_bit)))
+    t_lowered = next(tt for tt, on in flags if tt > raised[0] and not on)      # the health flag's own window
+    assert len(healthy) >= 15 and all(ok == (not raised[0] <= tt < t_lowered) for tt, ok in healthy)
+    assert sum(not ok for _, ok in healthy) >= 3
 
 
 FROZEN_BARO_GNSS = """
