@@ -118,7 +118,7 @@ _SENSORS = (mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SEN
             | mavlink2.MAV_SYS_STATUS_SENSOR_BATTERY)
 _NOT_PRESENT_HEALTHY = mavlink2.MAV_SYS_STATUS_GEOFENCE     # absent, so never failed (see the docstring)
 _NUMERIC_BITS = sum(NUMERIC_FLAGS.values())
-# SYS_STATUS health bit of each validated sensor, cleared while it is stale or timed out (firmware_sim/data_validator.py)
+# SYS_STATUS health bit of each validated sensor, cleared while it is stale or timed out (data_validator.py)
 _SENSOR_HEALTH_BIT = {"mag": mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG,
                       "baro": mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
                       "gnss": mavlink2.MAV_SYS_STATUS_SENSOR_GPS}
