@@ -24,24 +24,8 @@ from pathlib import Path
 import numpy as np
 from pygeomag import GeoMag
 
-from estimator.eskf import EskfConfig
-from estimator.snapshot import SNAP, SNAP_LEN
-from estimator.status import MEAS_KINDS
-from firmware_sim.drivers import Driver, altitude_from_pressure, gnss_to_ned
-from firmware_sim.estimator_task import EstimatorTask
-from firmware_sim.gcs import Gcs
-from firmware_sim.health import Health
-from firmware_sim.input_log import InputLog
-from firmware_sim.latency import FusionWatch, LatencyProbe
-from firmware_sim.mav_params import ParamTable, specs_for, write_param_file
-from firmware_sim.scheduler import Scheduler
-from firmware_sim.state_log import StateLog
-from firmware_sim.telemetry import TelemetryTask
+from firmware_sim.firmware import SNAP, SNAP_LEN, Firmware, FirmwareConfig
 from links.hil_mapping import MAPPINGS, build_links, channel_from_table
-from links.mavlink_in import MavlinkIn
-from links.mavlink_out import MavlinkOut
-from links.messages import BaroSample, GnssFix, MagSample
-from links.zenoh_link import STATE_RATE_HZ, StateOut
 
 from .error_truth import ErrorTruthLog
 from .external_truth import NEES_OFF_NOTE, ExternalTruth
@@ -137,22 +121,6 @@ def _build_links(cfg: RunConfig, sc: dict, profile: dict):
                        imu_latency_us=int(imu.get("latency_us", 0)), imu_jitter_us=int(imu.get("jitter_us", 0)))
 
 
-def _state_out_task(state_out, est, origin):
-    """50 Hz zenoh state publication: an output only (nothing it does feeds back into the run)."""
-    publish = state_out.pub.publish
-    snapshot = est.snapshot
-
-    def task(t_us: int) -> None:
-        if not est.aligned:
-            return
-        s = snapshot()
-        p = s[7:10]
-        flags = 1 | (2 if p[0] == p[0] else 0)      # position valid: not NaN
-        publish(est.t_imu_us, flags, s[0:4], s[4:7], p, s[10:13], s[13:16], origin)
-
-    return task
-
-
 def run(cfg: RunConfig) -> RunResult:
     t_start = time.perf_counter()
     sc = cfg.scenario
@@ -184,104 +152,16 @@ def run(cfg: RunConfig) -> RunResult:
     lk = _build_links(cfg, sc, profile)
     imu_link, can = lk.imu_tx, lk.sensor_tx
 
-    # ---- firmware ----
-    est_cfg = EskfConfig(mag_ned_gauss=tuple(world_field_ned_gauss(*home)),
-                         delay_us=max(150_000, gnss_latency_us + 30_000))
-    est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), est_cfg,
-                        gnss_gm_fraction=profile["gnss"]["gm_variance_fraction"])
-    est.warmup()
-    # MagneticFieldStrength2 and StaticPressure carry no timestamp: stamp them at reception minus
-    # the link's nominal latency, as ArduPilot does (the residual timing error is simulated too)
-    imu_drv = Driver(lk.imu_rx)
-    can_drv = Driver(lk.sensor_rx, nominal_latency_us=lk.sensor_nominal_latency_us)
-    tlog = Path(cfg.out_dir) / "telemetry.tlog" if cfg.out_dir else None
-    mav = MavlinkOut(cfg.mavlink_out, tlog, signing_key=cfg.mavlink_key)
-    health = Health()
-    tele = TelemetryTask(est, mav, health, home)
-    # ground-station side: parameters over the live tunables array, inbound on the telemetry socket
-    params = ParamTable(est.filter.prm, specs_for(cfg.filter))
-    if cfg.params:
-        params.apply(cfg.params)
-    gcs = Gcs(mav, MavlinkIn(mav), tele, params, health)
-
-    sched = Scheduler(TICK_US, realtime=cfg.realtime, target_scale=cfg.target_scale)
-    probe = LatencyProbe()
-    watch = FusionWatch(est.filter.status, MEAS_KINDS, probe)
-    now = sched.emulated_now_us
-    delivered = probe.delivered
-    at_arrival = cfg.gnss_fuse_at_arrival
-
-    def drivers_task(t_us: int) -> None:
-        # one CAN driver for the bus; each message goes to its sensor's handler
-        msgs = can_drv.poll(t_us)
-        if not msgs:
-            return
-        t_drv = now()
-        for m, t_arr in zip(msgs, can_drv.link.last_arrival_us, strict=True):
-            kind = type(m)
-            if kind is MagSample:
-                delivered("mag", m, t_arr, t_drv)
-                est.on_mag(m)
-            elif kind is BaroSample:
-                delivered("baro", m, t_arr, t_drv)
-                est.on_baro(m.t_us, altitude_from_pressure(m.pressure_pa))
-            elif kind is GnssFix:
-                if at_arrival:          # the ablation: the fix is taken as current (filter time)
-                    m.t_us = max(est.t_imu_us, 0)
-                delivered("gnss", m, t_arr, t_drv)
-                tele.on_gnss_fix(m)
-                g = gnss_to_ned(m, home)
-                if g is not None:
-                    est.on_gnss(g)
-
-    imu_fused = probe.samples["imu_to_fused"].append
-    imu_sent, imu_to_link, imu_to_driver = (a.append for a in probe.delivery_arrays("imu"))
-    imu_poll = imu_drv.poll
-    imu_rx = imu_drv.link
-    on_imu = est.on_imu
-    after_estimator = watch.after_estimator
-
-    def estimator_task(t_us: int) -> None:
-        # the IMU driver drains its FIFO; each sample goes to the filter with its own sample time
-        msgs = imu_poll(t_us)
-        if not msgs:
-            return
-        t_drv = now()
-        for s, t_arr in zip(msgs, imu_rx.last_arrival_us, strict=True):
-            t = s.t_us
-            imu_sent(t)                       # LatencyProbe.delivered("imu", ...), inlined for the 1 kHz path
-            if s.stamped:
-                imu_to_link(t_arr - t)
-            imu_to_driver(int(t_drv - t))
-            n_fusions = est.fusions
-            on_imu(s)
-            t_now = now()
-            imu_fused(int(t_now - t))
-            if est.fusions != n_fusions:      # only then can a fusion counter have moved
-                after_estimator(t_now)
-
-    def telemetry_task(t_us: int) -> None:
-        n = tele.n_attitude
-        tele.tick(t_us)            # the stream table (1 ms resolution for MAV_CMD_SET_MESSAGE_INTERVAL)
-        if tele.n_attitude != n:
-            watch.after_attitude(now(), est.t_imu_us)
-
-    sched.add("drivers", 1000, drivers_task)
-    sched.add("estimator", 1000, estimator_task)
-    sched.add("telemetry", 1000, telemetry_task)
-
-    sched.add("housekeeping", 1, est.housekeeping)   # HEARTBEAT is in the telemetry stream table
-    sched.add("health", 10, lambda t: health.evaluate(est.t_imu_us, est))
-    state_out = None
-    if cfg.zenoh_listen or cfg.zenoh_connect:
-        state_out = StateOut.open(cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_vehicle, cfg.zenoh_fallback)
-        sched.add("zenoh", STATE_RATE_HZ, _state_out_task(state_out, est, home))
-    sched.add("gcs", 50, gcs.poll)
-    if cfg.budgets is not None:
-        cfg.budgets.check_task_names(sched.task_names)
-    budgets_us = cfg.budgets.tasks_us if cfg.budgets is not None else {}
-    for task in sched.tasks:
-        task.budget_us = budgets_us.get(task.name, task.budget_us)
+    # ---- firmware: knows the links' receive ports, never the plant ----
+    fw = Firmware(FirmwareConfig(
+        home=home, filter=cfg.filter, dtype=cfg.dtype, mag_ned_gauss=tuple(world_field_ned_gauss(*home)),
+        gnss_latency_us=gnss_latency_us, gnss_gm_fraction=profile["gnss"]["gm_variance_fraction"],
+        mavlink_out=cfg.mavlink_out, tlog_path=Path(cfg.out_dir) / "telemetry.tlog" if cfg.out_dir else None,
+        mavlink_key=cfg.mavlink_key, params=cfg.params, zenoh_listen=cfg.zenoh_listen,
+        zenoh_connect=cfg.zenoh_connect, zenoh_vehicle=cfg.zenoh_vehicle, zenoh_fallback=cfg.zenoh_fallback,
+        realtime=cfg.realtime, target_scale=cfg.target_scale, budgets=cfg.budgets,
+        gnss_fuse_at_arrival=cfg.gnss_fuse_at_arrival, sensor_nominal_latency_us=lk.sensor_nominal_latency_us),
+        lk.imu_rx, lk.sensor_rx)
 
     # ---- logs (preallocated) ----
     n_log = n_ticks * TICK_US // LOG_PERIOD_US
@@ -290,7 +170,7 @@ def run(cfg: RunConfig) -> RunResult:
     tr_p = np.zeros((n_log, 3))
     tr_v = np.zeros((n_log, 3))
     es_row = np.full((n_log, SNAP_LEN), np.nan)     # the published snapshot (estimator/snapshot.py)
-    snapshot = est.snapshot
+    snapshot = fw.snapshot
     valid = np.zeros(n_log, bool)
     i_log = 0
     ext_truth = ExternalTruth.for_links(lk, home, n_log)    # None unless hil_tcp
@@ -301,22 +181,21 @@ def run(cfg: RunConfig) -> RunResult:
     # ---- the loop ----
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
-    sched.start(TICK_US)
-    f = est.filter
+    fw.start(TICK_US)
     tick = 0
     progress_every = max(1, n_ticks // 20)
     state_log = truth_log = None
     input_log = None
-    if cfg.smooth and cfg.filter in ("eskf", "eskf15"):
-        input_log = est.input_log = InputLog()
-    if cfg.consistency and cfg.filter in ("eskf", "eskf15", "iekf", "ukfm"):
-        state_log = StateLog(est, n_ticks * TICK_US // CONSISTENCY_PERIOD_US + 1)
-        truth_log = ErrorTruthLog(sensors)
+    if cfg.smooth:
+        input_log = fw.open_input_log()
+    if cfg.consistency:
+        state_log = fw.open_state_log(n_ticks * TICK_US // CONSISTENCY_PERIOD_US + 1)
+        truth_log = ErrorTruthLog(sensors) if state_log is not None else None
     clock = time.perf_counter_ns
     layer_ns = {"plant": 0, "sensors": 0, "link_send": 0}
-    pace = sched.pace if cfg.realtime else None
+    pace = fw.pace if cfg.realtime else None
     imu_send_block = getattr(imu_link, "send_block", None)
-    tick_fn = sched.tick
+    tick_fn = fw.tick
     while tick < n_ticks:
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
@@ -357,7 +236,7 @@ def run(cfg: RunConfig) -> RunResult:
                 tr_v[i_log] = tb.v_ned_mps[k]
                 if ext_truth is not None:
                     ext_truth.record(i_log, t_us)
-                if f.initialised:
+                if fw.initialised:
                     valid[i_log] = True
                     es_row[i_log] = snapshot()
                 i_log += 1
@@ -370,19 +249,14 @@ def run(cfg: RunConfig) -> RunResult:
         plant.close()
     worker_step_s = getattr(plant, "step_ns", 0) * 1e-9
     loop_cpu_s += worker_step_s     # the worker's core counts too: CPU cost, not waiting
-    mav.close()
+    fw.close()
     if cfg.out_dir:
-        write_param_file(Path(cfg.out_dir) / "params.txt", params.values())  # final values, live edits included
-    if state_out is not None:
-        state_out.close()
+        fw.write_params(Path(cfg.out_dir) / "params.txt")
     # where the loop's host time went: the firmware's tasks from the scheduler's own timing (the
     # receive side of the links runs inside the drivers/estimator tasks), the rest is the logging
     # and loop overhead
     layers_s = {k: v * 1e-9 for k, v in layer_ns.items()}
-    for task in sched.tasks:
-        layers_s[f"firmware/{task.name}"] = sum(task.durations_ns) * 1e-9
-    layers_s["scheduler_overhead"] = max(0.0, sum(sched.frame_ns) * 1e-9
-                                         - sum(v for k, v in layers_s.items() if k.startswith("firmware/")))
+    layers_s.update(fw.layers_s())
     layers_s["logging_and_loop"] = max(0.0, loop_wall_s - sum(layers_s.values()))
 
     t_log, tr_q, tr_p, tr_v = t_log[:i_log], tr_q[:i_log], tr_p[:i_log], tr_v[:i_log]
@@ -400,34 +274,20 @@ def run(cfg: RunConfig) -> RunResult:
         est_e[valid] = np.degrees(np.column_stack(quat_to_euler_zyx(es_q[valid])))
     estimate = {"q": es_q, "euler_deg": est_e, "p": es_p, "v": es_v,
                 "sigma_euler_deg": np.degrees(es_se), "sigma_p": es_sp}
-    fusion = {}
-    for i, kind in enumerate(MEAS_KINDS):
-        rec = f.status[i]
-        if rec["n_fused"] or rec["n_rejected"]:
-            fusion[kind] = {"fused": int(rec["n_fused"]), "rejected": int(rec["n_rejected"]),
-                            "nonfinite": int(rec["n_nonfinite"]),
-                            "nis_mean": float(rec["nis_sum"] / rec["n_fused"]) if rec["n_fused"] else None,
-                            "iter_mean": float(rec["iter_sum"] / rec["n_fused"]) if rec["n_fused"] else None}
+    fwr = fw.report()
     links = lk.report()
     lk.close()                          # zenoh sensor sessions, the simulator's TCP connection (idempotent)
-    if state_out is not None:
-        links["zenoh"] = state_out.report()
-    return RunResult(cfg, duration_s, t_log, truth, estimate, valid, sched.timing_report(), startup_s,
-                     loop_wall_s, counters={**f.counters(), "imu_rejected_by_task": est.n_imu_rejected},
-                     links=links, fusion=fusion,
-                     telemetry={**mav.stats, "signing": mav.signing, "inbound": dict(gcs.inp.stats),
-                                "gcs": gcs.report(), "streams_sent": dict(tele.sent), "rates_hz": tele.rates_hz(),
-                                "params": params.values()},
-                     numeric=dict(est.numeric),
-                     health=health.report(), latency_ms=probe.report_ms(), frame=sched.frame_report(),
-                     layers_s=layers_s, loop_cpu_s=loop_cpu_s,
+    if fwr["zenoh"] is not None:
+        links["zenoh"] = fwr["zenoh"]
+    raw = fwr["raw"]
+    return RunResult(cfg, duration_s, t_log, truth, estimate, valid, fwr["timing_us"], startup_s,
+                     loop_wall_s, counters=fwr["counters"], links=links, fusion=fwr["fusion"],
+                     telemetry=fwr["telemetry"], numeric=fwr["numeric"], health=fwr["health"],
+                     latency_ms=fwr["latency_ms"], frame=fwr["frame"], layers_s=layers_s, loop_cpu_s=loop_cpu_s,
                      plant={"mode": plant_mode, "worker_step_s": worker_step_s if plant_mode == "process" else None},
-                     raw={"task_ns": {t.name: np.frombuffer(t.durations_ns, np.int64) for t in sched.tasks},
-                          "latency_us": {k: np.frombuffer(a, np.int64) for k, a in probe.samples.items()},
-                          "delivered_t_us": {k: np.frombuffer(a, np.int64) for k, a in probe.delivered_t_us.items()},
-                          "fused_t_us": {k: np.frombuffer(a, np.int64) for k, a in probe.fused_t_us.items()},
+                     raw={"task_ns": raw["task_ns"], "latency_us": raw["latency_us"],
+                          "delivered_t_us": raw["delivered_t_us"], "fused_t_us": raw["fused_t_us"],
                           "state_log": state_log.arrays() if state_log is not None else None,
-                          "error_truth": truth_log,
-                          "input_log": input_log, "filter_cfg": f.cfg, "filter_prm": np.array(f.prm, np.float64)},
+                          "error_truth": truth_log, "input_log": input_log,
+                          "filter_cfg": raw["filter_cfg"], "filter_prm": raw["filter_prm"]},
                      truth_source=truth_source, nees_note=nees_note)
-

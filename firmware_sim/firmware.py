@@ -1,0 +1,301 @@
+"""The firmware as one object: drivers → estimator task → telemetry, on a deterministic 1 kHz scheduler.
+
+``Firmware(cfg, imu_rx, sensor_rx)`` is what would run on the flight controller. Its inputs are two link
+receive ports (``receive(t_us) -> list`` of ``links.messages`` records, plus ``last_arrival_us`` in the same
+order): the IMU port, polled by the estimator task, and the port of the other sensors (mag, baro, GNSS),
+polled by the driver task. Its outputs are MAVLink telemetry (``links.mavlink_out.MavlinkOut``, with the
+ground-station handler ``Gcs`` answering on the same socket) and, optionally, the state over zenoh
+(``links.zenoh_link.StateOut``). It knows nothing of the plant or the truth: a test builds it and ticks it
+from hand-made messages (tests/test_firmware.py).
+
+Scheduler task table (fixed order; every task runs at the tick it is due, see firmware_sim/scheduler.py):
+
+    drivers      1 kHz  mag, baro, GNSS from the sensor port → the estimator task's queues
+    estimator    1 kHz  IMU samples from the IMU port → the filter (delayed horizon + output predictor)
+    telemetry    1 kHz  the MAVLink stream table (50 Hz ATTITUDE, 1 Hz HEARTBEAT, ...)
+    housekeeping 1 Hz   numeric health of the filter
+    health       10 Hz  sensor health flags (SYS_STATUS, EKF_STATUS_REPORT)
+    zenoh        50 Hz  state out (only with a zenoh session)
+    gcs          50 Hz  inbound ground-station messages (params, commands, missions, FTP)
+
+The harness drives it: ``start(t0_us)``, then ``tick(t_us)`` (the scheduler's own bound method, no extra
+call per tick) at every 1 ms; ``pace(t_us)`` in real time. It reads the published state by ``snapshot()``
+(a list laid out by ``SNAP``, re-exported here) when ``initialised``; after the loop ``close()`` and
+``report()`` (the fusion / counters / telemetry / health / latency / numeric / timing sections).
+
+The 1 kHz path is kept lean: task bodies are methods, but what they call per tick is bound once here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from estimator.eskf import EskfConfig
+from estimator.snapshot import SNAP, SNAP_LEN
+from estimator.status import MEAS_KINDS
+from links.mavlink_in import MavlinkIn
+from links.mavlink_out import MavlinkOut
+from links.messages import BaroSample, GnssFix, MagSample
+from links.zenoh_link import STATE_RATE_HZ, StateOut
+
+from .drivers import Driver, altitude_from_pressure, gnss_to_ned
+from .estimator_task import EstimatorTask
+from .gcs import Gcs
+from .health import Health
+from .input_log import InputLog
+from .latency import FusionWatch, LatencyProbe
+from .mav_params import ParamTable, specs_for, write_param_file
+from .scheduler import Scheduler
+from .state_log import StateLog
+from .telemetry import TelemetryTask
+
+__all__ = ["SNAP", "SNAP_LEN", "Firmware", "FirmwareConfig"]
+
+TICK_US = 1000
+MIN_DELAY_US = 150_000          # the fusion horizon's delay: at least this ...
+DELAY_MARGIN_US = 30_000        # ... and the GNSS latency plus this margin
+STATE_LOG_FILTERS = ("eskf", "eskf15", "iekf", "ukfm")   # filters with an x, P for NEES (StateLog)
+INPUT_LOG_FILTERS = ("eskf", "eskf15")                   # filters the RTS replay (tools/smooth.py) can replay
+
+
+@dataclass
+class FirmwareConfig:
+    """What the firmware is told: filter, numeric type, home, tuning inputs, outputs and their settings.
+
+    ``home`` is (lat°, lon°, alt m above the ellipsoid), the NED origin. ``mag_ned_gauss`` is the world
+    magnetic field at home (NED, gauss), ``gnss_latency_us`` the receiver latency the firmware assumes
+    (it sets the delayed horizon), ``gnss_gm_fraction`` the Gauss-Markov share of the GNSS position
+    variance. ``estimator`` overrides the whole estimator configuration (then the two are unused).
+    """
+
+    home: tuple[float, float, float]
+    filter: str = "eskf"
+    dtype: str = "float64"
+    mag_ned_gauss: tuple[float, float, float] = (0.2, 0.0, 0.4)
+    gnss_latency_us: int = 0
+    gnss_gm_fraction: float = 0.8
+    estimator: EskfConfig | None = None
+    mavlink_out: str | None = None          # URL (None: no socket; the tlog is still written)
+    tlog_path: Path | None = None
+    mavlink_key: bytes | None = None        # 32-byte MAVLink 2 signing key
+    params: dict | None = None              # {MAVLink param name: value} applied at start
+    zenoh_listen: list | None = None        # state out: endpoints; with zenoh_connect also None, no session
+    zenoh_connect: list | None = None
+    zenoh_vehicle: str = "sitl1"
+    zenoh_fallback: bool = False
+    realtime: bool = False
+    target_scale: float = 1.0
+    budgets: object = None                  # firmware_sim.budgets.Budgets (None: the defaults)
+    gnss_fuse_at_arrival: bool = False      # ablation: fixes taken as current at reception
+    sensor_nominal_latency_us: int = 0      # stamps messages without a sample time: reception − this
+
+    def estimator_config(self) -> EskfConfig:
+        if self.estimator is not None:
+            return self.estimator
+        return EskfConfig(mag_ned_gauss=tuple(self.mag_ned_gauss),
+                          delay_us=max(MIN_DELAY_US, self.gnss_latency_us + DELAY_MARGIN_US))
+
+
+class Firmware:
+    def __init__(self, cfg: FirmwareConfig, imu_rx, sensor_rx):
+        self.cfg = cfg
+        self.home = home = tuple(cfg.home)
+        self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(),
+                                       gnss_gm_fraction=cfg.gnss_gm_fraction)
+        est.warmup()
+        # MagneticFieldStrength2 and StaticPressure carry no timestamp: stamp them at reception minus
+        # the link's nominal latency, as ArduPilot does (the residual timing error is simulated too)
+        self.imu_drv = Driver(imu_rx)
+        self.sensor_drv = Driver(sensor_rx, nominal_latency_us=cfg.sensor_nominal_latency_us)
+        self.mav = mav = MavlinkOut(cfg.mavlink_out, cfg.tlog_path, signing_key=cfg.mavlink_key)
+        self.health = health = Health()
+        self.tele = tele = TelemetryTask(est, mav, health, home)
+        # ground-station side: parameters over the live tunables array, inbound on the telemetry socket
+        self.params = ParamTable(est.filter.prm, specs_for(cfg.filter))
+        if cfg.params:
+            self.params.apply(cfg.params)
+        self.gcs = Gcs(mav, MavlinkIn(mav), tele, self.params, health)
+        self.sched = sched = Scheduler(TICK_US, realtime=cfg.realtime, target_scale=cfg.target_scale)
+        self.probe = probe = LatencyProbe()
+        self.watch = watch = FusionWatch(est.filter.status, MEAS_KINDS, probe)
+        self.filter = est.filter
+        self.snapshot = est.snapshot
+        self.tick = sched.tick              # the harness calls the scheduler directly: no call added per tick
+        self.pace = sched.pace
+        # bound once: the 1 kHz task bodies read these instead of walking attribute chains
+        self._now = sched.emulated_now_us
+        self._delivered = probe.delivered
+        self._imu_fused = probe.samples["imu_to_fused"].append
+        self._imu_sent, self._imu_to_link, self._imu_to_driver = (a.append for a in probe.delivery_arrays("imu"))
+        self._imu_poll = self.imu_drv.poll
+        self._imu_rx = self.imu_drv.link
+        self._on_imu = est.on_imu
+        self._after_estimator = watch.after_estimator
+        self._tele_tick = tele.tick
+        self.state_out = None
+        self._build_tasks()
+
+    def _build_tasks(self) -> None:
+        cfg, sched = self.cfg, self.sched
+        sched.add("drivers", 1000, self.drivers_task)
+        sched.add("estimator", 1000, self.estimator_task)
+        sched.add("telemetry", 1000, self.telemetry_task)
+        sched.add("housekeeping", 1, self.est.housekeeping)   # HEARTBEAT is in the telemetry stream table
+        sched.add("health", 10, self.health_task)
+        if cfg.zenoh_listen or cfg.zenoh_connect:
+            self.state_out = StateOut.open(cfg.zenoh_listen, cfg.zenoh_connect, cfg.zenoh_vehicle,
+                                           cfg.zenoh_fallback)
+            self._publish_state = self.state_out.pub.publish
+            sched.add("zenoh", STATE_RATE_HZ, self.state_out_task)
+        sched.add("gcs", 50, self.gcs.poll)
+        if cfg.budgets is not None:
+            cfg.budgets.check_task_names(sched.task_names)
+        budgets_us = cfg.budgets.tasks_us if cfg.budgets is not None else {}
+        for task in sched.tasks:
+            task.budget_us = budgets_us.get(task.name, task.budget_us)
+
+    # ---------------------------------------------------------------- tasks
+    def drivers_task(self, t_us: int) -> None:
+        """One CAN driver for the bus; each message goes to its sensor's handler."""
+        drv = self.sensor_drv
+        msgs = drv.poll(t_us)
+        if not msgs:
+            return
+        est, delivered = self.est, self._delivered
+        t_drv = self._now()
+        for m, t_arr in zip(msgs, drv.link.last_arrival_us, strict=True):
+            kind = type(m)
+            if kind is MagSample:
+                delivered("mag", m, t_arr, t_drv)
+                est.on_mag(m)
+            elif kind is BaroSample:
+                delivered("baro", m, t_arr, t_drv)
+                est.on_baro(m.t_us, altitude_from_pressure(m.pressure_pa))
+            elif kind is GnssFix:
+                if self.cfg.gnss_fuse_at_arrival:   # the ablation: the fix is taken as current (filter time)
+                    m.t_us = max(est.t_imu_us, 0)
+                delivered("gnss", m, t_arr, t_drv)
+                self.tele.on_gnss_fix(m)
+                g = gnss_to_ned(m, self.home)
+                if g is not None:
+                    est.on_gnss(g)
+
+    def estimator_task(self, t_us: int) -> None:
+        """The IMU driver drains its FIFO; each sample goes to the filter with its own sample time."""
+        msgs = self._imu_poll(t_us)
+        if not msgs:
+            return
+        now, est, on_imu = self._now, self.est, self._on_imu
+        imu_sent, imu_to_link, imu_to_driver, imu_fused = \
+            self._imu_sent, self._imu_to_link, self._imu_to_driver, self._imu_fused
+        t_drv = now()
+        for s, t_arr in zip(msgs, self._imu_rx.last_arrival_us, strict=True):
+            t = s.t_us
+            imu_sent(t)                       # LatencyProbe.delivered("imu", ...), inlined for the 1 kHz path
+            if s.stamped:
+                imu_to_link(t_arr - t)
+            imu_to_driver(int(t_drv - t))
+            n_fusions = est.fusions
+            on_imu(s)
+            t_now = now()
+            imu_fused(int(t_now - t))
+            if est.fusions != n_fusions:      # only then can a fusion counter have moved
+                self._after_estimator(t_now)
+
+    def telemetry_task(self, t_us: int) -> None:
+        tele = self.tele
+        n = tele.n_attitude
+        self._tele_tick(t_us)      # the stream table (1 ms resolution for MAV_CMD_SET_MESSAGE_INTERVAL)
+        if tele.n_attitude != n:
+            self.watch.after_attitude(self._now(), self.est.t_imu_us)
+
+    def health_task(self, t_us: int) -> None:
+        self.health.evaluate(self.est.t_imu_us, self.est)
+
+    def state_out_task(self, t_us: int) -> None:
+        """50 Hz zenoh state publication: an output only (nothing it does feeds back into the run)."""
+        est = self.est
+        if not est.aligned:
+            return
+        s = est.snapshot()
+        p = s[7:10]
+        flags = 1 | (2 if p[0] == p[0] else 0)      # position valid: not NaN
+        self._publish_state(est.t_imu_us, flags, s[0:4], s[4:7], p, s[10:13], s[13:16], self.home)
+
+    # ---------------------------------------------------------------- harness interface
+    def start(self, t0_us: int) -> None:
+        """Anchor the scheduler (real-time pacing) at sim time ``t0_us``."""
+        self.sched.start(t0_us)
+
+    @property
+    def initialised(self) -> bool:
+        """The filter runs: ``snapshot()`` is the published estimate (before: all NaN)."""
+        return self.filter.initialised
+
+    @property
+    def task_names(self) -> list[str]:
+        return self.sched.task_names
+
+    def open_state_log(self, n_max: int) -> StateLog | None:
+        """The 10 Hz horizon state + P log for NEES (None for a filter without one)."""
+        return StateLog(self.est, n_max) if self.cfg.filter in STATE_LOG_FILTERS else None
+
+    def open_input_log(self) -> InputLog | None:
+        """The estimator's input log for the post-flight RTS replay (None for a filter it cannot replay)."""
+        if self.cfg.filter not in INPUT_LOG_FILTERS:
+            return None
+        self.est.input_log = InputLog()
+        return self.est.input_log
+
+    def write_params(self, path: Path) -> None:
+        """params.txt: the final values, live edits included."""
+        write_param_file(path, self.params.values())
+
+    def close(self) -> None:
+        """Close the telemetry socket, the tlog and the zenoh session (call once, after the loop)."""
+        self.mav.close()
+        if self.state_out is not None:
+            self.state_out.close()
+
+    def fusion_report(self) -> dict:
+        fusion = {}
+        for i, kind in enumerate(MEAS_KINDS):
+            rec = self.filter.status[i]
+            if rec["n_fused"] or rec["n_rejected"]:
+                fusion[kind] = {"fused": int(rec["n_fused"]), "rejected": int(rec["n_rejected"]),
+                                "nonfinite": int(rec["n_nonfinite"]),
+                                "nis_mean": float(rec["nis_sum"] / rec["n_fused"]) if rec["n_fused"] else None,
+                                "iter_mean": float(rec["iter_sum"] / rec["n_fused"]) if rec["n_fused"] else None}
+        return fusion
+
+    def layers_s(self) -> dict:
+        """Host seconds per firmware task and the scheduler's own overhead (from the scheduler's timing)."""
+        sched = self.sched
+        out = {f"firmware/{task.name}": sum(task.durations_ns) * 1e-9 for task in sched.tasks}
+        out["scheduler_overhead"] = max(0.0, sum(sched.frame_ns) * 1e-9 - sum(out.values()))
+        return out
+
+    def report(self) -> dict:
+        """The firmware's sections of the run's result (after ``close()``)."""
+        f, sched, probe, mav, tele, gcs = self.filter, self.sched, self.probe, self.mav, self.tele, self.gcs
+        return {
+            "timing_us": sched.timing_report(),
+            "counters": {**f.counters(), "imu_rejected_by_task": self.est.n_imu_rejected},
+            "fusion": self.fusion_report(),
+            "telemetry": {**mav.stats, "signing": mav.signing, "inbound": dict(gcs.inp.stats),
+                          "gcs": gcs.report(), "streams_sent": dict(tele.sent), "rates_hz": tele.rates_hz(),
+                          "params": self.params.values()},
+            "numeric": dict(self.est.numeric),
+            "health": self.health.report(),
+            "latency_ms": probe.report_ms(),
+            "frame": sched.frame_report(),
+            "zenoh": self.state_out.report() if self.state_out is not None else None,
+            "raw": {"task_ns": {t.name: np.frombuffer(t.durations_ns, np.int64) for t in sched.tasks},
+                    "latency_us": {k: np.frombuffer(a, np.int64) for k, a in probe.samples.items()},
+                    "delivered_t_us": {k: np.frombuffer(a, np.int64) for k, a in probe.delivered_t_us.items()},
+                    "fused_t_us": {k: np.frombuffer(a, np.int64) for k, a in probe.fused_t_us.items()},
+                    "filter_cfg": f.cfg, "filter_prm": np.array(f.prm, np.float64)},
+        }
