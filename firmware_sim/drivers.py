@@ -1,19 +1,28 @@
-"""Sensor drivers: read messages from their links and hand the estimator task samples in its units.
+"""Sensor drivers: read messages from their link ports and hand the estimator task samples in its units.
 
 Drivers stamp each sample with the best sample time the link allows: the sensor's own time when
-the message carries one, else reception time minus the link's nominal latency.
-Conversions done here, as on a flight controller:
+the message carries one, else reception time minus the link's nominal latency. Restamping makes a
+new record (``restamp``): what the link delivered is never mutated.
+
+``Driver`` polls one port (the IMU's, whose samples go to the filter as they are). ``SensorDriver``
+polls the port that carries the other sensors and dispatches by message type, doing the conversions
+a flight controller's drivers do:
+- magnetometer: as is (body FRD, gauss);
 - barometer: ISA pressure → altitude (m above mean sea level);
 - GNSS: geodetic → tangent-plane NED about the configured origin with pymap3d (the same
-  projection the simulator uses), at GNSS rate.
+  projection the simulator uses), at GNSS rate; a fix without 3-D lock is not passed on.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import pymap3d
+
+from links.messages import BaroSample, GnssFix, MagSample
 
 T0_K = 288.15
 P0_PA = 101325.0
@@ -37,8 +46,26 @@ class GnssNed:
     fix_type: int
 
 
+def gnss_to_ned(fix, origin: tuple[float, float, float]) -> GnssNed | None:
+    """A 3-D fix in tangent-plane NED about ``origin`` (None for no fix or a non-finite one)."""
+    if fix.fix_type < 3:
+        return None
+    n, e, d = pymap3d.geodetic2ned(fix.lat_deg, fix.lon_deg, fix.alt_m, *origin)
+    return GnssNed(fix.t_us, np.array([n, e, d]), np.asarray(fix.v_ned_mps, float),
+                   fix.h_acc_m, fix.v_acc_m, fix.s_acc_mps, fix.fix_type)
+
+
+def restamp(m, t_us: int):
+    """A copy of message ``m`` with sample time ``t_us`` (its ``stamped`` flag, the wire's, is kept)."""
+    return dataclasses.replace(m, t_us=int(t_us))
+
+
 class Driver:
-    """Polls one link; ``nominal_latency_us`` stamps messages that carry no sample time."""
+    """Polls one port; ``nominal_latency_us`` stamps messages that carry no sample time.
+
+    ``poll(t_us)`` returns the messages received by ``t_us``, each stamped; ``last_arrival_us`` of the
+    port gives their arrival times in the same order.
+    """
 
     def __init__(self, link, nominal_latency_us: int = 0):
         self.link = link
@@ -51,28 +78,66 @@ class Driver:
             self.n_received += len(msgs)
             for m in msgs:
                 if not m.stamped:
-                    m.t_us = t_us - self.nominal_latency_us
+                    return self._stamped(msgs, t_us)
         return msgs
 
-
-def gnss_to_ned(fix, origin: tuple[float, float, float]) -> GnssNed | None:
-    """A 3-D fix in tangent-plane NED about ``origin`` (None for no fix or a non-finite one)."""
-    if fix.fix_type < 3:
-        return None
-    n, e, d = pymap3d.geodetic2ned(fix.lat_deg, fix.lon_deg, fix.alt_m, *origin)
-    return GnssNed(fix.t_us, np.array([n, e, d]), np.asarray(fix.v_ned_mps, float),
-                   fix.h_acc_m, fix.v_acc_m, fix.s_acc_mps, fix.fix_type)
+    def _stamped(self, msgs: list, t_us: int) -> list:
+        t = t_us - self.nominal_latency_us
+        return [m if m.stamped else restamp(m, t) for m in msgs]
 
 
-class GnssDriver(Driver):
-    def __init__(self, link, origin: tuple[float, float, float], nominal_latency_us: int = 0):
+class SensorDriver(Driver):
+    """The driver of the port carrying mag, baro and GNSS: stamps, converts, dispatches by message type.
+
+    Sinks (called in arrival order): ``on_mag(MagSample)``, ``on_baro(t_us, h_amsl_m)``,
+    ``on_gnss(GnssNed)`` (3-D fixes only), ``on_fix(GnssFix)`` (every fix, as received, for
+    telemetry). ``delivered(sensor, msg, t_arrival_us, t_driver_us)`` sees every message with the
+    driver's time ``now()`` of the poll (the latency probe). ``fix_time`` (an ablation): when given,
+    every fix is restamped at reception to ``fix_time()``, as if it were current.
+    """
+
+    def __init__(self, link, origin: tuple[float, float, float], *, on_mag: Callable, on_baro: Callable,
+                 on_gnss: Callable, on_fix: Callable | None = None, delivered: Callable | None = None,
+                 now: Callable[[], float] | None = None, fix_time: Callable[[], int] | None = None,
+                 nominal_latency_us: int = 0):
         super().__init__(link, nominal_latency_us)
-        self.origin = origin
+        self.origin = tuple(origin)
+        self.on_mag, self.on_baro, self.on_gnss = on_mag, on_baro, on_gnss
+        self.on_fix = on_fix
+        self.delivered = delivered if delivered is not None else (lambda *a: None)
+        self.now = now if now is not None else (lambda: 0.0)
+        self.fix_time = fix_time
+        self.n_unknown = 0             # messages of a type this driver does not handle (dropped)
+        self._handlers = {MagSample: self._mag, BaroSample: self._baro, GnssFix: self._gnss}
 
-    def poll(self, t_us: int) -> list[GnssNed]:
-        out = []
-        for fix in super().poll(t_us):
-            g = gnss_to_ned(fix, self.origin)
-            if g is not None:
-                out.append(g)
-        return out
+    def service(self, t_us: int) -> None:
+        """Poll the port and hand each message to its sink."""
+        msgs = self.poll(t_us)
+        if not msgs:
+            return
+        t_drv = self.now()
+        handlers = self._handlers
+        for m, t_arr in zip(msgs, self.link.last_arrival_us, strict=True):
+            h = handlers.get(type(m))
+            if h is None:
+                self.n_unknown += 1
+            else:
+                h(m, t_arr, t_drv)
+
+    def _mag(self, m: MagSample, t_arr: int, t_drv: float) -> None:
+        self.delivered("mag", m, t_arr, t_drv)
+        self.on_mag(m)
+
+    def _baro(self, m: BaroSample, t_arr: int, t_drv: float) -> None:
+        self.delivered("baro", m, t_arr, t_drv)
+        self.on_baro(m.t_us, altitude_from_pressure(m.pressure_pa))
+
+    def _gnss(self, m: GnssFix, t_arr: int, t_drv: float) -> None:
+        if self.fix_time is not None:       # the ablation: the fix is taken as current
+            m = restamp(m, self.fix_time())
+        self.delivered("gnss", m, t_arr, t_drv)
+        if self.on_fix is not None:
+            self.on_fix(m)
+        g = gnss_to_ned(m, self.origin)
+        if g is not None:
+            self.on_gnss(g)

@@ -38,10 +38,9 @@ from estimator.snapshot import SNAP, SNAP_LEN
 from estimator.status import MEAS_KINDS
 from links.mavlink_in import MavlinkIn
 from links.mavlink_out import MavlinkOut
-from links.messages import BaroSample, GnssFix, MagSample
 from links.zenoh_link import STATE_RATE_HZ, StateOut
 
-from .drivers import Driver, altitude_from_pressure, gnss_to_ned
+from .drivers import Driver, SensorDriver
 from .estimator_task import EstimatorTask
 from .gcs import Gcs
 from .health import Health
@@ -109,7 +108,6 @@ class Firmware:
         # MagneticFieldStrength2 and StaticPressure carry no timestamp: stamp them at reception minus
         # the link's nominal latency, as ArduPilot does (the residual timing error is simulated too)
         self.imu_drv = Driver(imu_rx)
-        self.sensor_drv = Driver(sensor_rx, nominal_latency_us=cfg.sensor_nominal_latency_us)
         self.mav = mav = MavlinkOut(cfg.mavlink_out, cfg.tlog_path, signing_key=cfg.mavlink_key)
         self.health = health = Health()
         self.tele = tele = TelemetryTask(est, mav, health, home)
@@ -121,13 +119,20 @@ class Firmware:
         self.sched = sched = Scheduler(TICK_US, realtime=cfg.realtime, target_scale=cfg.target_scale)
         self.probe = probe = LatencyProbe()
         self.watch = watch = FusionWatch(est.filter.status, MEAS_KINDS, probe)
+        # MagneticFieldStrength2 and StaticPressure carry no timestamp: stamp them at reception minus
+        # the link's nominal latency, as ArduPilot does (the residual timing error is simulated too)
+        self.sensor_drv = SensorDriver(
+            sensor_rx, home, on_mag=est.on_mag, on_baro=est.on_baro, on_gnss=est.on_gnss, on_fix=tele.on_gnss_fix,
+            delivered=probe.delivered, now=sched.emulated_now_us,
+            fix_time=self._filter_time_us if cfg.gnss_fuse_at_arrival else None,
+            nominal_latency_us=cfg.sensor_nominal_latency_us)
+        self._sensor_service = self.sensor_drv.service
         self.filter = est.filter
         self.snapshot = est.snapshot
         self.tick = sched.tick              # the harness calls the scheduler directly: no call added per tick
         self.pace = sched.pace
         # bound once: the 1 kHz task bodies read these instead of walking attribute chains
         self._now = sched.emulated_now_us
-        self._delivered = probe.delivered
         self._imu_fused = probe.samples["imu_to_fused"].append
         self._imu_sent, self._imu_to_link, self._imu_to_driver = (a.append for a in probe.delivery_arrays("imu"))
         self._imu_poll = self.imu_drv.poll
@@ -159,29 +164,12 @@ class Firmware:
 
     # ---------------------------------------------------------------- tasks
     def drivers_task(self, t_us: int) -> None:
-        """One CAN driver for the bus; each message goes to its sensor's handler."""
-        drv = self.sensor_drv
-        msgs = drv.poll(t_us)
-        if not msgs:
-            return
-        est, delivered = self.est, self._delivered
-        t_drv = self._now()
-        for m, t_arr in zip(msgs, drv.link.last_arrival_us, strict=True):
-            kind = type(m)
-            if kind is MagSample:
-                delivered("mag", m, t_arr, t_drv)
-                est.on_mag(m)
-            elif kind is BaroSample:
-                delivered("baro", m, t_arr, t_drv)
-                est.on_baro(m.t_us, altitude_from_pressure(m.pressure_pa))
-            elif kind is GnssFix:
-                if self.cfg.gnss_fuse_at_arrival:   # the ablation: the fix is taken as current (filter time)
-                    m.t_us = max(est.t_imu_us, 0)
-                delivered("gnss", m, t_arr, t_drv)
-                self.tele.on_gnss_fix(m)
-                g = gnss_to_ned(m, self.home)
-                if g is not None:
-                    est.on_gnss(g)
+        """One driver for the bus carrying mag, baro and GNSS: it stamps, converts and dispatches by type."""
+        self._sensor_service(t_us)
+
+    def _filter_time_us(self) -> int:
+        """The ablation's stamp for a fix taken as current: the filter's newest IMU time."""
+        return max(self.est.t_imu_us, 0)
 
     def estimator_task(self, t_us: int) -> None:
         """The IMU driver drains its FIFO; each sample goes to the filter with its own sample time."""
