@@ -1,6 +1,10 @@
-"""One SITL run: plant → sensors → links → firmware → estimator → telemetry, truth kept aside.
+"""One SITL run, the thin harness: plant → sensors → links → ``Firmware`` ticks; truth kept aside.
 
-The composer owns the simulation clock (integer µs, 1 kHz ticks). The plant runs ahead in
+``run(cfg)`` builds the rig (``_build``: plant, sensor suite, link mapping, and the firmware
+(firmware_sim/firmware.py) on the links' receive ports), runs the loop (``_loop``), records the
+10 ms rows and the NEES logs (hil/recorder.py) and assembles the ``RunResult`` (``_result``).
+
+The harness owns the simulation clock (integer µs, 1 kHz ticks). The plant runs ahead in
 blocks of ``BLOCK`` ticks: it is open loop (JSBSim's own autopilot flies it; nothing from the
 firmware feeds back), so stepping it in blocks changes no result and lets truth conversion and
 sensor noise be vectorised. By default it runs in its own process on the second core
@@ -24,22 +28,17 @@ from pathlib import Path
 import numpy as np
 from pygeomag import GeoMag
 
-from firmware_sim.firmware import SNAP, SNAP_LEN, Firmware, FirmwareConfig
+from firmware_sim.firmware import Firmware, FirmwareConfig
 from links.hil_mapping import MAPPINGS, build_links, channel_from_table
 
-from .error_truth import ErrorTruthLog
-from .external_truth import NEES_OFF_NOTE, ExternalTruth
 from .plant_worker import open_plant, resolve_mode
+from .recorder import LOG_PERIOD_US, Recorder
 from .scenario import ScenarioError
 from .sensors import SensorSuite, load_profile, rng_stream
-from .truth import quat_to_euler_zyx
 
 BLOCK = 1000           # plant ticks per block
-LOG_PERIOD_US = 10_000
-CONSISTENCY_PERIOD_US = 100_000   # 10 Hz NEES epochs
 TICK_US = 1000
 WMM_YEAR = 2026.5      # fixed epoch: the world-model field must not depend on the host's date
-CAN_NOMINAL_LATENCY_US = 200   # one classic-CAN frame at 1 Mbit/s plus driver time
 
 
 @dataclass
@@ -121,13 +120,20 @@ def _build_links(cfg: RunConfig, sc: dict, profile: dict):
                        imu_latency_us=int(imu.get("latency_us", 0)), imu_jitter_us=int(imu.get("jitter_us", 0)))
 
 
-def run(cfg: RunConfig) -> RunResult:
-    t_start = time.perf_counter()
-    sc = cfg.scenario
-    duration_s = float(cfg.duration_s if cfg.duration_s is not None else sc["duration_s"])
-    n_ticks = int(round(duration_s * 1e6 / TICK_US))
-    home = (sc["home"]["lat_deg"], sc["home"]["lon_deg"], sc["home"]["alt_m"])
+@dataclass
+class _Rig:
+    """What one run is built of: the plant (and its block plan), the sensors, the links and the firmware."""
 
+    plant: object
+    plant_mode: str
+    blocks: list
+    sensors: SensorSuite
+    lk: object
+    fw: Firmware
+
+
+def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
+    sc = cfg.scenario
     # ---- plant and sensors (hil side) ----
     # c172x, F450 or static, by the scenario's vehicle; a worker process loads and trims it while
     # the firmware below compiles its kernels
@@ -145,57 +151,40 @@ def run(cfg: RunConfig) -> RunResult:
         sensors = SensorSuite.from_profile(profile, cfg.seed, home, m_ned, faults=sc.get("fault") or None)
     except ValueError as e:
         raise ScenarioError(f"{sc.get('_path', sc['name'])}: {e}") from None
-    gnss_latency_us = sensors.gnss.latency_us
 
     # ---- links: the mapping says which transport carries which sensor (links/hil_mapping.py):
     # default = IMU on a direct (SPI-like) wire, mag, baro and GNSS on one DroneCAN bus; hil = all over MAVLink
     lk = _build_links(cfg, sc, profile)
-    imu_link, can = lk.imu_tx, lk.sensor_tx
 
     # ---- firmware: knows the links' receive ports, never the plant ----
     fw = Firmware(FirmwareConfig(
-        home=home, filter=cfg.filter, dtype=cfg.dtype, mag_ned_gauss=tuple(world_field_ned_gauss(*home)),
-        gnss_latency_us=gnss_latency_us, gnss_gm_fraction=profile["gnss"]["gm_variance_fraction"],
+        home=home, filter=cfg.filter, dtype=cfg.dtype, mag_ned_gauss=tuple(m_ned),
+        gnss_latency_us=sensors.gnss.latency_us, gnss_gm_fraction=profile["gnss"]["gm_variance_fraction"],
         mavlink_out=cfg.mavlink_out, tlog_path=Path(cfg.out_dir) / "telemetry.tlog" if cfg.out_dir else None,
         mavlink_key=cfg.mavlink_key, params=cfg.params, zenoh_listen=cfg.zenoh_listen,
         zenoh_connect=cfg.zenoh_connect, zenoh_vehicle=cfg.zenoh_vehicle, zenoh_fallback=cfg.zenoh_fallback,
         realtime=cfg.realtime, target_scale=cfg.target_scale, budgets=cfg.budgets,
         gnss_fuse_at_arrival=cfg.gnss_fuse_at_arrival, sensor_nominal_latency_us=lk.sensor_nominal_latency_us),
         lk.imu_rx, lk.sensor_rx)
+    return _Rig(plant, plant_mode, blocks, sensors, lk, fw)
 
-    # ---- logs (preallocated) ----
-    n_log = n_ticks * TICK_US // LOG_PERIOD_US
-    t_log = np.zeros(n_log, np.int64)
-    tr_q = np.zeros((n_log, 4))
-    tr_p = np.zeros((n_log, 3))
-    tr_v = np.zeros((n_log, 3))
-    es_row = np.full((n_log, SNAP_LEN), np.nan)     # the published snapshot (estimator/snapshot.py)
-    snapshot = fw.snapshot
-    valid = np.zeros(n_log, bool)
-    i_log = 0
-    ext_truth = ExternalTruth.for_links(lk, home, n_log)    # None unless hil_tcp
-    if hasattr(plant, "wait_started"):
-        plant.wait_started()          # the worker's model load and trim belong to start-up
-    startup_s = time.perf_counter() - t_start
 
-    # ---- the loop ----
+def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
+    """Plant block → sensors → links → firmware ticks (and the 10 ms rows); host time per layer."""
+    plant, sensors, lk, fw = rig.plant, rig.sensors, rig.lk, rig.fw
+    imu_link, can = lk.imu_tx, lk.sensor_tx
+    gnss_latency_us = sensors.gnss.latency_us
     wall0 = time.perf_counter()
     cpu0 = time.process_time()
     fw.start(TICK_US)
     tick = 0
     progress_every = max(1, n_ticks // 20)
-    state_log = truth_log = None
-    input_log = None
-    if cfg.smooth:
-        input_log = fw.open_input_log()
-    if cfg.consistency:
-        state_log = fw.open_state_log(n_ticks * TICK_US // CONSISTENCY_PERIOD_US + 1)
-        truth_log = ErrorTruthLog(sensors) if state_log is not None else None
     clock = time.perf_counter_ns
     layer_ns = {"plant": 0, "sensors": 0, "link_send": 0}
     pace = fw.pace if cfg.realtime else None
     imu_send_block = getattr(imu_link, "send_block", None)
     tick_fn = fw.tick
+    record = rec.row
     while tick < n_ticks:
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
@@ -215,8 +204,7 @@ def run(cfg: RunConfig) -> RunResult:
             for t, s in zip(emit_us, msgs, strict=True):
                 can.send(t + extra_us, s)
         lk.flush(int(tb.t_us[-1]))      # links that encode in send-time order do it now (HIL)
-        if truth_log is not None:
-            truth_log.after_block(tb)
+        rec.after_block(tb)
         layer_ns["plant"] += c1 - c0
         layer_ns["sensors"] += c2 - c1
         layer_ns["link_send"] += clock() - c2
@@ -225,69 +213,62 @@ def run(cfg: RunConfig) -> RunResult:
             if pace is not None:
                 pace(t_us)
             tick_fn(t_us)
-            if t_us % LOG_PERIOD_US:
-                continue
-            if state_log is not None and t_us % CONSISTENCY_PERIOD_US == 0:
-                state_log.record(t_us)
-            if i_log < n_log:
-                t_log[i_log] = t_us
-                tr_q[i_log] = tb.q_nb[k]
-                tr_p[i_log] = tb.p_ned_m[k]
-                tr_v[i_log] = tb.v_ned_mps[k]
-                if ext_truth is not None:
-                    ext_truth.record(i_log, t_us)
-                if fw.initialised:
-                    valid[i_log] = True
-                    es_row[i_log] = snapshot()
-                i_log += 1
+            if t_us % LOG_PERIOD_US == 0:
+                record(t_us, tb, k)
         tick += len(tb_t)
         if cfg.progress is not None and (tick % progress_every) < BLOCK:
             cfg.progress(tick / n_ticks)
-    loop_wall_s = time.perf_counter() - wall0
-    loop_cpu_s = time.process_time() - cpu0
+    return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": layer_ns}
+
+
+def run(cfg: RunConfig) -> RunResult:
+    t_start = time.perf_counter()
+    sc = cfg.scenario
+    duration_s = float(cfg.duration_s if cfg.duration_s is not None else sc["duration_s"])
+    n_ticks = int(round(duration_s * 1e6 / TICK_US))
+    home = (sc["home"]["lat_deg"], sc["home"]["lon_deg"], sc["home"]["alt_m"])
+    rig = _build(cfg, home, n_ticks)
+    rec = Recorder(n_ticks, TICK_US, rig.fw, rig.lk, home, rig.sensors, consistency=cfg.consistency,
+                   smooth=cfg.smooth)
+    if hasattr(rig.plant, "wait_started"):
+        rig.plant.wait_started()          # the worker's model load and trim belong to start-up
+    startup_s = time.perf_counter() - t_start
+    loop = _loop(cfg, rig, rec, n_ticks)
+    return _result(cfg, rig, rec, loop, duration_s, startup_s)
+
+
+def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: float, startup_s: float) -> RunResult:
+    """Close the plant, the firmware and the links, and assemble the run's result."""
+    plant, fw, lk = rig.plant, rig.fw, rig.lk
     if hasattr(plant, "close"):
         plant.close()
     worker_step_s = getattr(plant, "step_ns", 0) * 1e-9
-    loop_cpu_s += worker_step_s     # the worker's core counts too: CPU cost, not waiting
+    loop_cpu_s = loop["cpu_s"] + worker_step_s     # the worker's core counts too: CPU cost, not waiting
     fw.close()
     if cfg.out_dir:
         fw.write_params(Path(cfg.out_dir) / "params.txt")
     # where the loop's host time went: the firmware's tasks from the scheduler's own timing (the
     # receive side of the links runs inside the drivers/estimator tasks), the rest is the logging
     # and loop overhead
-    layers_s = {k: v * 1e-9 for k, v in layer_ns.items()}
+    layers_s = {k: v * 1e-9 for k, v in loop["layer_ns"].items()}
     layers_s.update(fw.layers_s())
-    layers_s["logging_and_loop"] = max(0.0, loop_wall_s - sum(layers_s.values()))
-
-    t_log, tr_q, tr_p, tr_v = t_log[:i_log], tr_q[:i_log], tr_p[:i_log], tr_v[:i_log]
-    es_q, es_v, es_p, es_se, es_sp = (np.ascontiguousarray(es_row[:i_log, SNAP[k]])
-                                      for k in ("q", "v", "p", "sig_e", "sig_p"))
-    valid = valid[:i_log]
-    truth_source, nees_note = "plant", None
-    if ext_truth is not None and ext_truth.received:      # the simulator's ground truth replaces the plant's
-        tr_q, tr_p, tr_v = ext_truth.arrays(i_log)
-        state_log = truth_log = None
-        truth_source, nees_note = "simulator", NEES_OFF_NOTE
-    truth = {"q": tr_q, "euler_deg": np.degrees(np.column_stack(quat_to_euler_zyx(tr_q))), "p": tr_p, "v": tr_v}
-    est_e = np.full((i_log, 3), np.nan)
-    if valid.any():
-        est_e[valid] = np.degrees(np.column_stack(quat_to_euler_zyx(es_q[valid])))
-    estimate = {"q": es_q, "euler_deg": est_e, "p": es_p, "v": es_v,
-                "sigma_euler_deg": np.degrees(es_se), "sigma_p": es_sp}
+    layers_s["logging_and_loop"] = max(0.0, loop["wall_s"] - sum(layers_s.values()))
+    rows = rec.finish()
     fwr = fw.report()
     links = lk.report()
     lk.close()                          # zenoh sensor sessions, the simulator's TCP connection (idempotent)
     if fwr["zenoh"] is not None:
         links["zenoh"] = fwr["zenoh"]
     raw = fwr["raw"]
-    return RunResult(cfg, duration_s, t_log, truth, estimate, valid, fwr["timing_us"], startup_s,
-                     loop_wall_s, counters=fwr["counters"], links=links, fusion=fwr["fusion"],
-                     telemetry=fwr["telemetry"], numeric=fwr["numeric"], health=fwr["health"],
+    return RunResult(cfg, duration_s, rows["t_us"], rows["truth"], rows["estimate"], rows["valid"],
+                     fwr["timing_us"], startup_s, loop["wall_s"], counters=fwr["counters"], links=links,
+                     fusion=fwr["fusion"], telemetry=fwr["telemetry"], numeric=fwr["numeric"], health=fwr["health"],
                      latency_ms=fwr["latency_ms"], frame=fwr["frame"], layers_s=layers_s, loop_cpu_s=loop_cpu_s,
-                     plant={"mode": plant_mode, "worker_step_s": worker_step_s if plant_mode == "process" else None},
+                     plant={"mode": rig.plant_mode,
+                            "worker_step_s": worker_step_s if rig.plant_mode == "process" else None},
                      raw={"task_ns": raw["task_ns"], "latency_us": raw["latency_us"],
                           "delivered_t_us": raw["delivered_t_us"], "fused_t_us": raw["fused_t_us"],
-                          "state_log": state_log.arrays() if state_log is not None else None,
-                          "error_truth": truth_log, "input_log": input_log,
-                          "filter_cfg": raw["filter_cfg"], "filter_prm": raw["filter_prm"]},
-                     truth_source=truth_source, nees_note=nees_note)
+                          "state_log": rows["state_log"], "error_truth": rows["error_truth"],
+                          "input_log": rows["input_log"], "filter_cfg": raw["filter_cfg"],
+                          "filter_prm": raw["filter_prm"]},
+                     truth_source=rows["truth_source"], nees_note=rows["nees_note"])
