@@ -19,11 +19,17 @@ def test_contracts_cover_the_forbidden_edges():
     import tomllib
 
     cfg = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]
-    by_src = {tuple(c["source_modules"]): set(c["forbidden_modules"]) for c in cfg["contracts"]}
+    by_src: dict[tuple, set] = {}
+    for c in cfg["contracts"]:
+        if c["type"] == "forbidden":
+            by_src.setdefault(tuple(c["source_modules"]), set()).update(c["forbidden_modules"])
     assert {"links", "firmware_sim", "hil", "tools"} <= by_src[("estimator",)]
     assert {"hil", "tools"} <= by_src[("firmware_sim",)]
     assert {"estimator", "firmware_sim"} <= by_src[("links",)]
-    assert "tools" in by_src[("hil",)]
+    assert {"tools", "estimator"} <= by_src[("hil",)]
+    # issue 13: the layers, top to bottom, with links and estimator independent of each other
+    layers = [c["layers"] for c in cfg["contracts"] if c["type"] == "layers"]
+    assert ["tools", "hil", "firmware_sim", "links | estimator"] in layers
 
 
 def test_every_package_opens_with_a_docstring():
