@@ -111,10 +111,15 @@ class SensorDriver(Driver):
         self._handlers = {MagSample: self._mag, BaroSample: self._baro, GnssFix: self._gnss}
 
     def service(self, t_us: int) -> None:
-        """Poll the port and hand each message to its sink."""
-        msgs = self.poll(t_us)
+        """Poll the port and hand each message to its sink (``poll`` inlined: this runs every tick)."""
+        msgs = self.link.receive(t_us)
         if not msgs:
             return
+        self.n_received += len(msgs)
+        for m in msgs:
+            if not m.stamped:
+                msgs = self._stamped(msgs, t_us)
+                break
         t_drv = self.now()
         handlers = self._handlers
         for m, t_arr in zip(msgs, self.link.last_arrival_us, strict=True):
