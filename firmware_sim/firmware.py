@@ -71,9 +71,9 @@ class FirmwareConfig:
     """
 
     home: tuple[float, float, float]
+    mag_ned_gauss: tuple[float, float, float]
     filter: str = "eskf"
     dtype: str = "float64"
-    mag_ned_gauss: tuple[float, float, float] = (0.2, 0.0, 0.4)
     gnss_latency_us: int = 0
     gnss_gm_fraction: float = 0.8
     estimator: EskfConfig | None = None
