@@ -105,9 +105,7 @@ class Firmware:
         self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(),
                                        gnss_gm_fraction=cfg.gnss_gm_fraction)
         est.warmup()
-        # MagneticFieldStrength2 and StaticPressure carry no timestamp: stamp them at reception minus
-        # the link's nominal latency, as ArduPilot does (the residual timing error is simulated too)
-        self.imu_drv = Driver(imu_rx)
+        self.imu_drv = Driver(imu_rx)      # IMU samples carry their sample time on every link
         self.mav = mav = MavlinkOut(cfg.mavlink_out, cfg.tlog_path, signing_key=cfg.mavlink_key)
         self.health = health = Health()
         self.tele = tele = TelemetryTask(est, mav, health, home)
