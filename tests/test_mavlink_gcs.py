@@ -693,6 +693,18 @@ def test_static_vehicle_reads_on_ground(tmp_path, isolated_mavutil):
     assert by["EXTENDED_SYS_STATE"][-1].landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
 
 
+@pytest.mark.timeout(180)
+def test_multirotor_announces_itself_as_a_quadrotor(tmp_path, isolated_mavutil):
+    """The F450 is a quadrotor on the wire (HEARTBEAT type, so ground stations pick multirotor modes)."""
+    out = tmp_path / "hover"
+    r = kfsitl("run", "--scenario", "hover_box", "--duration", "3", "--out", str(out), "--mavlink-out", "none",
+               "--zenoh", "none", "--quiet")
+    assert r.returncode == 0, r.stderr
+    hbs = _by_type(read_tlog(out / "telemetry.tlog"))["HEARTBEAT"]
+    assert hbs and {m.type for m in hbs} == {mavlink2.MAV_TYPE_QUADROTOR}
+    assert mavutil.mode_string_v10(hbs[-1]) == "STABILIZE"
+
+
 def _ftp(seq: int, session: int, opcode: int, data: bytes = b"", offset: int = 0):
     hdr = struct.pack("<HBBBBBBI", seq, session, opcode, len(data), 0, 0, 0, offset) + data
     return mavlink2.MAVLink_file_transfer_protocol_message(0, 1, 1, list(hdr.ljust(251, b"\0")))
