@@ -51,6 +51,8 @@ from types import MappingProxyType
 
 import numpy as np
 
+from .streams import rng_stream
+
 SENSORS = ("imu", "mag", "baro", "gnss")
 DEG = math.pi / 180.0
 G0 = 9.80665
@@ -130,8 +132,6 @@ class FaultSchedule:
     @classmethod
     def from_config(cls, items, seed: int = 0) -> FaultSchedule:
         """Validate a list of fault tables (dicts). Raises ValueError naming the fault, key and allowed range."""
-        from .sensors import rng_stream  # sensors imports this module; resolve the cycle lazily
-
         if items is None:
             return cls([])
         if isinstance(items, dict) or not isinstance(items, (list, tuple)):

@@ -30,7 +30,7 @@ commands bank = error (rad), so a large heading change is flown as a coordinated
 Steeper manoeuvres (``Manoeuvre.bank_deg`` / ``load_factor``) switch the matching hold off and are
 flown by :class:`hil.controller.BankLoadController` at 250 Hz until a later heading / altitude
 setpoint hands the axis back. Other vehicles: :mod:`hil.multirotor` (F450) and
-:class:`StaticPlant` (no JSBSim); :func:`make_plant` picks one from a scenario.
+:class:`StaticPlant` (no JSBSim); :func:`hil.vehicle.make_plant` picks one from a scenario.
 
 JSBSim side effects handled here: ``c172x.xml`` declares a CSV output (``JSBout172B.csv``) that JSBSim
 creates in the working directory at ``run_ic()`` even after ``disable_output()``; outputs are
@@ -563,27 +563,3 @@ class StaticPlant:
         t_us = np.arange(self._tick + 1, self._tick + n + 1, dtype=np.int64) * self.dt_us
         self._tick += n
         return self._block(t_us)
-
-
-def make_plant(sc: dict, dt_us: int, seed: int):
-    """The plant a validated scenario names (``vehicle``: c172x, F450 or static), not yet started."""
-    home = sc["home"]
-    ini = sc["initial"]
-    vehicle = sc["vehicle"]
-    common = dict(home_lat_deg=home["lat_deg"], home_lon_deg=home["lon_deg"], home_alt_m=home["alt_m"], dt_us=dt_us)
-    if vehicle == "static":
-        return StaticPlant(initial_alt_agl_m=ini.get("alt_agl_m", 0.0), initial_heading_deg=ini.get("heading_deg", 0.0),
-                           **common)
-    wind = sc.get("wind", {})
-    common.update(initial_alt_agl_m=ini["alt_agl_m"], initial_heading_deg=ini.get("heading_deg", 0.0),
-                  wind_ned_mps=tuple(wind.get(k, 0.0) for k in ("north_mps", "east_mps", "down_mps")),
-                  turbulence=wind.get("turbulence", "none"), seed=seed)
-    if vehicle == "F450":
-        from hil.multirotor import MultirotorPlant, Setpoint
-
-        sps = tuple(Setpoint(m["t_s"], m.get("north_m"), m.get("east_m"), m.get("alt_agl_m"), m.get("yaw_deg"),
-                             m.get("yaw_rate_dps")) for m in sc.get("manoeuvre", ()))
-        return MultirotorPlant(aircraft="F450", manoeuvres=sps, **common)
-    mans = tuple(Manoeuvre(m["t_s"], m.get("heading_deg"), m.get("altitude_ft"), m.get("bank_deg"),
-                           m.get("load_factor")) for m in sc.get("manoeuvre", ()))
-    return JsbsimPlant(aircraft=vehicle, initial_speed_kts=ini["speed_kts"], manoeuvres=mans, **common)

@@ -61,7 +61,7 @@ def _worker_main(args_in, out) -> None:
     dump = pickle.dump
     try:
         sc, dt_us, seed, block_sizes = pickle.load(args_in)
-        from .plant import make_plant
+        from .vehicle import make_plant
 
         plant = make_plant(sc, dt_us, seed)
         plant.start()
@@ -179,7 +179,7 @@ def open_plant(sc: dict, dt_us: int, seed: int, block_sizes: list[int], mode: st
     if resolve_mode(mode) == "process":
         plant = PlantWorker(sc, dt_us, seed, block_sizes)
     else:
-        from .plant import make_plant
+        from .vehicle import make_plant
 
         plant = make_plant(sc, dt_us, seed)
     plant.start()

@@ -7,7 +7,7 @@ the mean truth rate and specific force over its sample interval (an integrating 
 1 kHz that is the tick's own mean, see truth.py).
 
 Random streams. Every random quantity has its own named stream spawned from the scenario seed
-(:func:`rng_stream`, ``SeedSequence(seed, spawn_key=…)``): ``imu/turn_on``, ``imu/white``,
+(:func:`hil.streams.rng_stream`, ``SeedSequence(seed, spawn_key=…)``): ``imu/turn_on``, ``imu/white``,
 ``imu/rw``, ``imu/flicker/<pole>``, ``mag/turn_on``, ``mag/noise``, ``baro/turn_on``, ``baro/white``,
 ``baro/drift``, ``gnss/turn_on``, ``gnss/gm``, ``gnss/white``, ``gnss/vel``, ``gnss/sats`` and
 ``fault/<i>``. Changing one sensor's rate (or one noise term) therefore leaves every other stream,
@@ -49,7 +49,6 @@ from __future__ import annotations
 
 import math
 import tomllib
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,6 +60,7 @@ from links.messages import BaroSample, GnssFix, ImuSample, MagSample
 
 from . import faults as _faults
 from .isa import pressure_from_altitude, temperature_from_altitude
+from .streams import rng_stream
 from .truth import TruthBlock
 
 DEG = math.pi / 180.0
@@ -71,16 +71,6 @@ _WGS84 = pymap3d.Ellipsoid.from_name("wgs84")
 #: Allan deviation floor of flicker (bias instability) noise: σ_A = sqrt(2 ln 2 / π) · B (IEEE Std 952).
 FLICKER_ADEV = math.sqrt(2.0 * math.log(2.0) / math.pi)      # 0.6643
 FLICKER_HOLD_DIVISOR = 100.0                                    # a flicker pole is updated every τ/100
-
-
-def rng_stream(seed: int, name: str) -> np.random.Generator:
-    """The named child stream of the scenario seed.
-
-    ``name`` is a ``/``-separated path (``"imu"``, ``"imu/white"``, ``"fault/3"``); each component
-    becomes one spawn-key word (CRC-32 of its text), as ``SeedSequence.spawn`` builds keys.
-    """
-    key = tuple(zlib.crc32(part.encode()) for part in name.split("/"))
-    return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=key))
 
 
 # ---------------------------------------------------------------------------------------------------

@@ -28,10 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pymap3d  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-from hil.plant import make_plant  # noqa: E402
 from hil.run import TICK_US, world_field_ned_gauss  # noqa: E402
 from hil.scenario import load_scenario  # noqa: E402
 from hil.sensors import SensorSuite, load_profile  # noqa: E402
+from hil.vehicle import make_plant  # noqa: E402
 from links.mavlink_hil import HilLink  # noqa: E402
 
 

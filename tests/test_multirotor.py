@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from hil.multirotor import MultirotorPlant, Setpoint
-from hil.plant import make_plant
 from hil.scenario import load_scenario
 from hil.truth import G_N_MPS2, TruthBlock, quat_to_euler_zyx
+from hil.vehicle import make_plant
 from tests.test_plant import _angle_deg, _integrate_gyro
 
 HOME = dict(home_lat_deg=47.397742, home_lon_deg=8.545594, home_alt_m=488.0)

@@ -261,8 +261,8 @@ def test_bad_arguments():
 @pytest.fixture(scope="module")
 def aggressive():
     """The built-in `aggressive` scenario through make_plant, to 62 s (past the pull-up)."""
-    from hil.plant import make_plant
     from hil.scenario import load_scenario
+    from hil.vehicle import make_plant
 
     sc = load_scenario("aggressive")
     plant = make_plant(sc, 1000, seed=1)
@@ -329,8 +329,9 @@ def test_static_plant_is_at_rest_on_the_ground():
 
 def test_make_plant_picks_the_vehicle():
     from hil.multirotor import MultirotorPlant
-    from hil.plant import StaticPlant, make_plant
+    from hil.plant import StaticPlant
     from hil.scenario import load_scenario
+    from hil.vehicle import make_plant
 
     kinds = {n: type(make_plant(load_scenario(n), 1000, 1)) for n in ("cruise", "hover_box", "static")}
     assert kinds == {"cruise": JsbsimPlant, "hover_box": MultirotorPlant, "static": StaticPlant}

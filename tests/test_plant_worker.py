@@ -8,10 +8,10 @@ from dataclasses import fields
 
 import pytest
 
-from hil.plant import make_plant
 from hil.plant_worker import PlantWorker, open_plant, resolve_mode
 from hil.scenario import load_scenario
 from hil.truth import TruthBlock
+from hil.vehicle import make_plant
 
 pytestmark = pytest.mark.timeout(120)
 

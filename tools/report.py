@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -70,6 +71,10 @@ def metrics(res, convergence_s: float) -> dict:
     }
 
 
+def smoothed_metrics(res, smoothed: dict, convergence_s: float) -> dict:
+    """:func:`metrics` of the RTS-smoothed estimate (tools/smooth.py ``smooth_run``) on the run's own rows."""
+    view = SimpleNamespace(t_us=res.t_us, valid=smoothed["valid"], truth=res.truth, estimate=smoothed["estimate"])
+    return metrics(view, convergence_s)
 
 
 def nees_summary(res, convergence_s: float) -> dict | None:
@@ -194,8 +199,6 @@ def write_outputs(res, out_dir: Path, wall_start: float, seed_source: str = "def
         se = sm["estimate"]
         write_csv(out_dir / "smoothed.csv", EST_COLS, res.t_us,
                   np.column_stack([se["euler_deg"], se["q"], se["p"], se["v"], se["sigma_euler_deg"], se["sigma_p"]]))
-        from tools.smooth import smoothed_metrics
-
         m = smoothed_metrics(res, sm, rep["convergence_s"])
         rep["smoothed_attitude_rmse_deg"] = m["attitude_rmse_deg"]
         rep["smoothed_position_rmse_m"] = m["position_rmse_m"]

@@ -14,7 +14,7 @@ import numpy as np
 
 from hil.run import RunConfig, run
 from hil.scenario import load_scenario
-from tools.report import metrics
+from tools.report import metrics, smoothed_metrics
 
 ANEES_WINDOW_S = (5.0, 60.0)
 
@@ -24,7 +24,7 @@ def run_seeds(scenario: str = "cruise", filt: str = "eskf", seeds=range(1, 31), 
     """One metrics row per seed; ESKF rows also hold ``nees`` (per-epoch NEES by subset) and ``layout``,
     and, for the seeds in ``smooth_seeds``, ``smoothed`` (the RTS-smoothed run's metrics)."""
     from tools.nees import nees_per_epoch
-    from tools.smooth import smooth_run, smoothed_metrics
+    from tools.smooth import smooth_run
 
     sc = load_scenario(scenario)
     out = []

@@ -19,8 +19,6 @@ Memory: three ndx² matrices per epoch (≈ 12 kB for 22 states), so runs are li
 
 from __future__ import annotations
 
-from types import SimpleNamespace
-
 import numpy as np
 
 MAX_SMOOTH_S = 300.0
@@ -117,10 +115,3 @@ def smooth_run(res) -> dict:
     est["sigma_euler_deg"][valid] = _euler_sigma_deg(q, P_s[near][:, da, da])
     est["sigma_p"][valid] = np.sqrt(np.maximum(np.diagonal(P_s[near][:, dp, dp], axis1=1, axis2=2), 0.0))
     return {"estimate": est, "valid": valid, "epochs": int(hist.n)}
-
-
-def smoothed_metrics(res, smoothed: dict, convergence_s: float) -> dict:
-    from tools.report import metrics
-
-    view = SimpleNamespace(t_us=res.t_us, valid=smoothed["valid"], truth=res.truth, estimate=smoothed["estimate"])
-    return metrics(view, convergence_s)
