@@ -29,8 +29,8 @@ from hil.sensors import (
     known_profiles,
     load_profile,
     resolve_profile,
-    rng_stream,
 )
+from hil.streams import rng_stream
 from hil.truth import (
     TruthBlock,
     derive_rate_and_specific_force,
