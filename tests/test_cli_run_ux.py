@@ -151,7 +151,7 @@ def test_scored_run_prints_samples_and_window(slice10):
     # rows every 10 ms from convergence_s = 5.0 s to the last row at 10.0 s
     assert rep["scored_window_s"] == [pytest.approx(5.0), pytest.approx(10.0)]
     assert rep["scored_samples"] == 501 and rep["score_note"] is None
-    from tools.cli import print_summary
+    from tools.run_cli import print_summary
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
@@ -220,7 +220,7 @@ def test_version():
 
 
 def test_prepare_out_removes_only_kfsitl_files(tmp_path):
-    from tools.cli import UsageError, _prepare_out
+    from tools.cli_common import UsageError, prepare_out
     from tools.outputs import kfsitl_files
 
     for name in kfsitl_files():
@@ -228,9 +228,9 @@ def test_prepare_out_removes_only_kfsitl_files(tmp_path):
     (tmp_path / "mine.csv").write_text("keep")
     (tmp_path / "sub").mkdir()
     (tmp_path / "sub" / "report.json").write_text("keep")     # only the folder's own files are kfsitl's
-    assert _prepare_out(tmp_path) == tmp_path
+    assert prepare_out(tmp_path) == tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.csv", "sub"]
     assert (tmp_path / "sub" / "report.json").read_text() == "keep"
     (tmp_path / "report.json").mkdir()
     with pytest.raises(UsageError, match="report.json is in the way"):
-        _prepare_out(tmp_path)
+        prepare_out(tmp_path)

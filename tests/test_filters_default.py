@@ -25,7 +25,7 @@ def _run(filter_name: str, scenario: dict, duration_s: float):
 @pytest.mark.timeout(1800)
 @pytest.mark.parametrize("filter_name", FILTERS)
 def test_default_scenario_every_filter_finite_and_within_10_m(filter_name, capsys):
-    from tools.cli import print_summary
+    from tools.run_cli import print_summary
 
     res, rep = _run(filter_name, load_scenario("cruise"), 60.0)
     v = res.valid

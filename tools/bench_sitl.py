@@ -18,14 +18,15 @@ import json
 import tempfile
 from pathlib import Path
 
+from tools.cli_common import EXIT_INTERRUPTED
+from tools.run_cli import run_command
+
 CASES = (("default", []), ("hil", ["--links", "hil"]))
 
 
 def _one(name: str, extra: list[str], duration_s: float, scenario: str) -> dict:
-    from tools.cli import EXIT_INTERRUPTED, main
-
     with tempfile.TemporaryDirectory(prefix=f"kfsitl-bench-{name}-") as d:
-        rc = main(["run", "--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet", *extra])
+        rc = run_command(["--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet", *extra])
         if rc == EXIT_INTERRUPTED:          # Ctrl-C ended the run early: its figures are not the bench's
             raise KeyboardInterrupt
         if rc != 0:
