@@ -52,7 +52,6 @@ import numpy as np
 from numba import njit
 
 from .iterated import accept_trial
-from .iterated_models import quat_log_s
 from .kernel_common import add_block, attitude_reset
 from .layout import BLK_ATT, BLK_BAROB, BLK_COMP
 from .models.baro import baro_model
@@ -60,7 +59,7 @@ from .models.gnss_pos import gnss_pos_model
 from .models.gnss_vel import gnss_vel_model
 from .models.mag import mag_model
 from .params import PRM_IEKF_LM_TAU, PRM_IEKF_MAX_ITER, PRM_IEKF_MODE, PRM_IEKF_TOL, PRM_LEVER_X
-from .so3 import quat_exp_s, quat_mul_s
+from .so3 import quat_exp_s, quat_log_s, quat_mul_s
 from .status import MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL
 from .update import cholesky_inplace, cholesky_solve, innovation_cov, innovation_nis, kalman_update
 

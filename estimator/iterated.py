@@ -44,7 +44,7 @@ file supplies three small njit functions and one driver loop::
         code = it_advance(x, xt, opts, Wnn, Wn, Wm, Wmn, LR, st, cost)
     code = it_finish(code, Pout, Wnn, Wn, st)
 
-(iterated_models.py has four such drivers.) ``x`` always holds the accepted iterate; ``cost[k]``
+(tests/iterated_models.py has four such drivers.) ``x`` always holds the accepted iterate; ``cost[k]``
 is J after the k-th accepted step (cost[0] at x̄).
 """
 

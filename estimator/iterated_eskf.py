@@ -22,13 +22,12 @@ import numpy as np
 from numba import njit
 
 from .iterated import IT_EVAL, ST_ALPHA, ST_ITER, IteratedWork, it_advance, it_finish, it_start, make_opts
-from .iterated_models import jr_inv, quat_log_s
 from .layout import BLK, BLK_ATT, BLOCK_SLOTS, CORE15, OPTIONAL
 from .models.baro import baro_model
 from .models.gnss_pos import gnss_pos_model
 from .models.gnss_vel import gnss_vel_model
 from .models.mag import mag_model
-from .so3 import quat_exp_s, quat_mul_s
+from .so3 import jr_inv, quat_exp_s, quat_log_s, quat_mul_s
 from .status import MEAS, MEAS_BARO, MEAS_DIM, MEAS_GNSS_POS, MEAS_GNSS_VEL
 
 _dims = [0] * len(BLOCK_SLOTS)

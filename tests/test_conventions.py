@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator.conventions import (
+from tests.conventions import (
     hamilton_to_jpl,
     jpl_product,
     jpl_rotation,

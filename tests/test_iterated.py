@@ -12,7 +12,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from estimator.iterated import IT_ARMIJO, IT_CONVERGED, IT_GN, IT_LM
-from estimator.iterated_models import map_update
+from tests.iterated_models import map_update
 
 TIGHT = dict(xtol=1e-15, ftol=1e-15, gtol=1e-15)
 

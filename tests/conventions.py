@@ -1,5 +1,8 @@
 """Conversions to the JPL quaternion / left-perturbation conventions of other libraries.
 
+Test code (tests/test_conventions.py checks them against scipy and the definitions): no filter
+or tool converts at run time, so the conversions live with the tests until one does.
+
 Ours (CONVENTIONS.md): Hamilton ``q_nb = [w, x, y, z]`` (body → NED), right error
 ``q = q̂ ⊗ Exp(δθ_b)`` with δθ in the body frame.
 

@@ -1,4 +1,9 @@
-"""Manifolds and measurement models for the iterated update (iterated.py), each with its driver.
+"""Toy manifolds and measurement models for the iterated update (estimator/iterated.py), each with its driver.
+
+Test code only (tests/test_iterated.py): the production uses of the iterated update are the
+iterated ESKF (estimator/iterated_eskf.py, estimator/iekf_kernels.py). The SO(3) pieces they share
+with these toys, ``quat_log_s`` and ``jr_inv``, live in estimator/so3.py.
+
 
 Manifolds (``plus(x, dx, alpha, lay, out)``, ``minus(x, x0, lay, d, A)``):
   * ``rn``: ℝⁿ, ⊞ = +, ⊟ = −, A = I;
@@ -16,7 +21,7 @@ Models (``model(x, z, prm, r, H)``, r = z − h(x), H = ∂h(x ⊞ δ)/∂δ):
 import numpy as np
 from numba import njit
 
-from .iterated import (
+from estimator.iterated import (
     IT_EVAL,
     ST_ACCEPTED,
     ST_ALPHA,
@@ -32,7 +37,7 @@ from .iterated import (
     it_start,
     make_opts,
 )
-from .so3 import quat_exp_s, quat_mul_s, quat_rot_s
+from estimator.so3 import jr_inv, quat_exp_s, quat_log_s, quat_mul_s, quat_rot_s
 
 
 # ------------------------------------------------------------------------ manifolds
@@ -49,38 +54,6 @@ def rn_minus(x, x0, lay, d, A):
         d[i] = x[i] - x0[i]
         for j in range(n):
             A[i, j] = A.dtype.type(1.0) if i == j else A.dtype.type(0.0)
-
-
-@njit(cache=True)
-def quat_log_s(like, w, x, y, z):
-    """Log(q) of a unit quaternion as a tuple (rad), shortest rotation."""
-    if w < 0:
-        w, x, y, z = -w, -x, -y, -z
-    nv = np.sqrt(x * x + y * y + z * z)
-    if nv < like.dtype.type(1e-7):
-        k = like.dtype.type(2.0) / w
-    else:
-        k = like.dtype.type(2.0) * np.arctan2(nv, w) / nv
-    return k * x, k * y, k * z
-
-
-@njit(cache=True)
-def jr_inv(like, p0, p1, p2, A):
-    """A[:3,:3] = J_r⁻¹(φ) = I + ½[φ]× + (1/θ² − (1 + cos θ)/(2θ sin θ)) [φ]×²."""
-    dt = like.dtype.type
-    th2 = p0 * p0 + p1 * p1 + p2 * p2
-    if th2 < dt(1e-8):
-        c = dt(1.0 / 12.0) + th2 * dt(1.0 / 720.0)
-    else:
-        th = np.sqrt(th2)
-        c = dt(1.0) / th2 - (dt(1.0) + np.cos(th)) / (dt(2.0) * th * np.sin(th))
-    # [φ]×² = φφᵀ − θ² I
-    S = ((dt(0.0), -p2, p1), (p2, dt(0.0), -p0), (-p1, p0, dt(0.0)))
-    ph = (p0, p1, p2)
-    for i in range(3):
-        for j in range(3):
-            s2 = ph[i] * ph[j] - (th2 if i == j else dt(0.0))
-            A[i, j] = (dt(1.0) if i == j else dt(0.0)) + dt(0.5) * S[i][j] + c * s2
 
 
 @njit(cache=True)
