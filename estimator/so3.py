@@ -194,22 +194,3 @@ def quat_log_s(like, w, x, y, z):
     else:
         k = like.dtype.type(2.0) * np.arctan2(nv, w) / nv
     return k * x, k * y, k * z
-
-
-@njit(cache=True)
-def jr_inv(like, p0, p1, p2, A):
-    """A[:3,:3] = J_r⁻¹(φ) = I + ½[φ]× + (1/θ² − (1 + cos θ)/(2θ sin θ)) [φ]×²."""
-    dt = like.dtype.type
-    th2 = p0 * p0 + p1 * p1 + p2 * p2
-    if th2 < dt(1e-8):
-        c = dt(1.0 / 12.0) + th2 * dt(1.0 / 720.0)
-    else:
-        th = np.sqrt(th2)
-        c = dt(1.0) / th2 - (dt(1.0) + np.cos(th)) / (dt(2.0) * th * np.sin(th))
-    # [φ]×² = φφᵀ − θ² I
-    S = ((dt(0.0), -p2, p1), (p2, dt(0.0), -p0), (-p1, p0, dt(0.0)))
-    ph = (p0, p1, p2)
-    for i in range(3):
-        for j in range(3):
-            s2 = ph[i] * ph[j] - (th2 if i == j else dt(0.0))
-            A[i, j] = (dt(1.0) if i == j else dt(0.0)) + dt(0.5) * S[i][j] + c * s2

@@ -2,7 +2,7 @@
 
 State: any ESKF layout (``eskf15``, ``eskf``; offsets from ``lay``, the storage-only ``comp``
 block unused). Retraction and its inverse are the ESKF's right, body-frame ones (CONVENTIONS.md,
-iterated_eskf.eskf_plus)::
+eskf_manifold.eskf_plus)::
 
     x ⊞ ξ = [q ⊗ Exp(ξ_θ), every other block + ξ_block]
     x ⊟ x0 = [Log(q0⁻¹ ⊗ q), differences]
@@ -23,13 +23,13 @@ first-order model as its error; the ESKF's nominal step holds it instead).
 Update: χ_j = x̂ ⊞ ξ_j, y_j = h(χ_j), ŷ = Σ w y_j, S = (1/α²) Σ w (y_j − ŷ)(·)ᵀ + R,
 P_ξy = (1/α²) Σ w ξ_j (y_j − ŷ)ᵀ, K = P_ξy S⁻¹ (Cholesky solve), x̂ ← x̂ ⊞ K(z − ŷ),
 P ← P − K S Kᵀ (symmetrised). Models: the ESKF's own (estimator/models/, through
-iterated_eskf.eskf_model: h(x) = −(0 − h(x))), so lever arm and bias states are handled alike.
+eskf_manifold.eskf_model: h(x) = −(0 − h(x))), so lever arm and bias states are handled alike.
 """
 
 import numpy as np
 from numba import njit
 
-from .iterated_eskf import BLOCK_NDX, eskf_model, eskf_plus
+from .eskf_manifold import BLOCK_NDX, eskf_model, eskf_plus
 from .layout import BLK_ATT, BLK_BA, BLK_BG, BLK_GNSSB, BLK_POS, BLK_VEL
 from .params import PRM_GNSS_BIAS_TAU, PRM_GRAVITY
 from .so3 import quat_exp_s, quat_mul_s, quat_rot_s

@@ -1,9 +1,8 @@
 """Toy manifolds and measurement models for the iterated update (estimator/iterated.py), each with its driver.
 
-Test code only (tests/test_iterated.py): the production uses of the iterated update are the
-iterated ESKF (estimator/iterated_eskf.py, estimator/iekf_kernels.py). The SO(3) pieces they share
-with these toys, ``quat_log_s`` and ``jr_inv``, live in estimator/so3.py.
-
+Test code only (tests/test_iterated.py, and ``jr_inv`` for tests/iterated_eskf.py, the dense
+iterated ESKF). The filter's own iterated update (``--filter iekf``) is estimator/iekf_kernels.py;
+the piece it shares with these toys, ``quat_log_s``, lives in estimator/so3.py.
 
 Manifolds (``plus(x, dx, alpha, lay, out)``, ``minus(x, x0, lay, d, A)``):
   * ``rn``: ℝⁿ, ⊞ = +, ⊟ = −, A = I;
@@ -37,7 +36,7 @@ from estimator.iterated import (
     it_start,
     make_opts,
 )
-from estimator.so3 import jr_inv, quat_exp_s, quat_log_s, quat_mul_s, quat_rot_s
+from estimator.so3 import quat_exp_s, quat_log_s, quat_mul_s, quat_rot_s
 
 
 # ------------------------------------------------------------------------ manifolds
@@ -54,6 +53,25 @@ def rn_minus(x, x0, lay, d, A):
         d[i] = x[i] - x0[i]
         for j in range(n):
             A[i, j] = A.dtype.type(1.0) if i == j else A.dtype.type(0.0)
+
+
+@njit(cache=True)
+def jr_inv(like, p0, p1, p2, A):
+    """A[:3,:3] = J_r⁻¹(φ) = I + ½[φ]× + (1/θ² − (1 + cos θ)/(2θ sin θ)) [φ]×²."""
+    dt = like.dtype.type
+    th2 = p0 * p0 + p1 * p1 + p2 * p2
+    if th2 < dt(1e-8):
+        c = dt(1.0 / 12.0) + th2 * dt(1.0 / 720.0)
+    else:
+        th = np.sqrt(th2)
+        c = dt(1.0) / th2 - (dt(1.0) + np.cos(th)) / (dt(2.0) * th * np.sin(th))
+    # [φ]×² = φφᵀ − θ² I
+    S = ((dt(0.0), -p2, p1), (p2, dt(0.0), -p0), (-p1, p0, dt(0.0)))
+    ph = (p0, p1, p2)
+    for i in range(3):
+        for j in range(3):
+            s2 = ph[i] * ph[j] - (th2 if i == j else dt(0.0))
+            A[i, j] = (dt(1.0) if i == j else dt(0.0)) + dt(0.5) * S[i][j] + c * s2
 
 
 @njit(cache=True)

@@ -225,8 +225,8 @@ def eskf_pair(seed, yaw_err=0.0):
 def test_iterated_eskf_gnss_pos_is_the_eskf_update():
     """Linear in the error state: one Gauss-Newton step is the ESKF's fusion (reset included to first order)."""
     from estimator.eskf import Eskf, fuse_direct
-    from estimator.iterated_eskf import EskfIterated
     from estimator.rts import eskf_minus
+    from tests.iterated_eskf import EskfIterated
     f, rng = eskf_pair(0)
     g = Eskf(layout="eskf")
     g.x[:], g.P[:] = f.x, f.P
@@ -242,8 +242,8 @@ def test_iterated_eskf_gnss_pos_is_the_eskf_update():
 
 
 def test_iterated_eskf_mag_with_a_large_heading_error_reaches_the_map():
-    from estimator.iterated_eskf import EskfIterated
     from estimator.rts import eskf_minus, eskf_plus
+    from tests.iterated_eskf import EskfIterated
     f, rng = eskf_pair(1, yaw_err=0.4)
     L = f.layout
     xbar, P = np.array(f.x), np.array(f.P)

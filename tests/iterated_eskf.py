@@ -1,6 +1,10 @@
-"""The iterated update for ESKF states: the ESKF's manifold and its own measurement models.
+"""The iterated update for ESKF states (a dense reference, test code): the ESKF's manifold and its models.
 
-``solve_eskf`` runs iterated.py's Gauss-Newton / LM / Armijo loop on an ESKF nominal state of
+Used by tests/test_iterated.py. The filter's own iterated update (``--filter iekf``) is
+estimator/iekf_kernels.py; the retraction ``eskf_plus`` and the dense models ``eskf_model`` are
+estimator/eskf_manifold.py (shared with the UKF-M).
+
+``solve_eskf`` runs estimator/iterated.py's Gauss-Newton / LM / Armijo loop on an ESKF nominal state of
 any layout (offsets from ``lay``), with the measurement models of estimator/models/ (the same
 code the ESKF fuses with, so an iterated ESKF and the plain one cannot drift apart):
 
@@ -11,9 +15,6 @@ code the ESKF fuses with, so an iterated ESKF and the plain one cannot drift apa
 (x, P) like ``eskf.fuse_direct`` (no gate, no variance floors: those stay the filter's job).
 The posterior covariance is the inverse Gauss-Newton Hessian in the tangent space of the final
 iterate, (I − KH) A⁻¹ P A⁻ᵀ, which to first order is the ESKF's reset G P⁺ Gᵀ (G = I − [½δθ]×).
-
-Numba cache trap: the block dimensions below are module constants built from layout.py; after
-changing layout.py run ``make clean-cache`` (CONVENTIONS.md).
 """
 
 from __future__ import annotations
@@ -21,38 +22,14 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from .iterated import IT_EVAL, ST_ALPHA, ST_ITER, IteratedWork, it_advance, it_finish, it_start, make_opts
-from .layout import BLK, BLK_ATT, BLOCK_SLOTS, CORE15, OPTIONAL
-from .models.baro import baro_model
-from .models.gnss_pos import gnss_pos_model
-from .models.gnss_vel import gnss_vel_model
-from .models.mag import mag_model
-from .so3 import jr_inv, quat_exp_s, quat_log_s, quat_mul_s
-from .status import MEAS, MEAS_BARO, MEAS_DIM, MEAS_GNSS_POS, MEAS_GNSS_VEL
+from estimator.eskf_manifold import BLOCK_NDX, eskf_model, eskf_plus
+from estimator.iterated import IT_EVAL, ST_ALPHA, ST_ITER, IteratedWork, it_advance, it_finish, it_start, make_opts
+from estimator.layout import BLK_ATT
+from estimator.so3 import quat_log_s, quat_mul_s
+from estimator.status import MEAS, MEAS_DIM
+from tests.iterated_models import jr_inv
 
-_dims = [0] * len(BLOCK_SLOTS)
-for _b in CORE15 + tuple(OPTIONAL.values()):
-    _dims[BLK[_b.name]] = _b.ndx
-BLOCK_NDX = tuple(_dims)            # tangent dimension per slot (0: storage only)
 KINDS = ("gnss_pos", "gnss_vel", "baro", "mag")
-
-
-@njit(cache=True)
-def eskf_plus(x, dx, alpha, lay, out):
-    for i in range(x.shape[0]):
-        out[i] = x[i]
-    for s in range(len(BLOCK_NDX)):
-        ix, ie = lay[2 * s], lay[2 * s + 1]
-        if ix < 0 or BLOCK_NDX[s] == 0:
-            continue
-        if s == BLK_ATT:
-            dw, da, db, dc = quat_exp_s(x, alpha * dx[ie], alpha * dx[ie + 1], alpha * dx[ie + 2])
-            w, a, b, c = quat_mul_s(x[ix], x[ix + 1], x[ix + 2], x[ix + 3], dw, da, db, dc)
-            nq = np.sqrt(w * w + a * a + b * b + c * c)
-            out[ix], out[ix + 1], out[ix + 2], out[ix + 3] = w / nq, a / nq, b / nq, c / nq
-        else:
-            for k in range(BLOCK_NDX[s]):
-                out[ix + k] = x[ix + k] + alpha * dx[ie + k]
 
 
 @njit(cache=True)
@@ -73,26 +50,6 @@ def eskf_minus(x, x0, lay, d, A):
         else:
             for k in range(BLOCK_NDX[s]):
                 d[ie + k] = x[ix + k] - x0[ix + k]
-
-
-@njit(cache=True)
-def eskf_model(kind, x, lay, prm, z, r, H, y, Hc, hcols, Rw):
-    """r = z − h(x) and the dense H (m×n) from the ESKF's model of ``kind``; returns m."""
-    if kind == MEAS_GNSS_POS:
-        m, nh = gnss_pos_model(x, lay, prm, z, y, Hc, hcols, Rw)
-    elif kind == MEAS_GNSS_VEL:
-        m, nh = gnss_vel_model(x, lay, prm, z, y, Hc, hcols, Rw)
-    elif kind == MEAS_BARO:
-        m, nh = baro_model(x, lay, prm, z, y, Hc, hcols, Rw)
-    else:
-        m, nh = mag_model(x, lay, prm, z, y, Hc, hcols, Rw)
-    for i in range(m):
-        r[i] = y[i]
-        for j in range(H.shape[1]):
-            H[i, j] = H.dtype.type(0.0)
-        for c in range(nh):
-            H[i, hcols[c]] = Hc[i, c]
-    return m
 
 
 @njit(cache=True)
