@@ -181,3 +181,16 @@ def quat_rot_s(like, w, x, y, z):
     return (one - two * (y * y + z * z), two * (x * y - w * z), two * (x * z + w * y),
             two * (x * y + w * z), one - two * (x * x + z * z), two * (y * z - w * x),
             two * (x * z - w * y), two * (y * z + w * x), one - two * (x * x + y * y))
+
+
+@njit(cache=True)
+def quat_log_s(like, w, x, y, z):
+    """Log(q) of a unit quaternion as a tuple (rad), shortest rotation."""
+    if w < 0:
+        w, x, y, z = -w, -x, -y, -z
+    nv = np.sqrt(x * x + y * y + z * z)
+    if nv < like.dtype.type(1e-7):
+        k = like.dtype.type(2.0) / w
+    else:
+        k = like.dtype.type(2.0) * np.arctan2(nv, w) / nv
+    return k * x, k * y, k * z

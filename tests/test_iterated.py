@@ -12,7 +12,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from estimator.iterated import IT_ARMIJO, IT_CONVERGED, IT_GN, IT_LM
-from estimator.iterated_models import map_update
+from tests.iterated_models import map_update
 
 TIGHT = dict(xtol=1e-15, ftol=1e-15, gtol=1e-15)
 
@@ -225,8 +225,8 @@ def eskf_pair(seed, yaw_err=0.0):
 def test_iterated_eskf_gnss_pos_is_the_eskf_update():
     """Linear in the error state: one Gauss-Newton step is the ESKF's fusion (reset included to first order)."""
     from estimator.eskf import Eskf, fuse_direct
-    from estimator.iterated_eskf import EskfIterated
     from estimator.rts import eskf_minus
+    from tests.iterated_eskf import EskfIterated
     f, rng = eskf_pair(0)
     g = Eskf(layout="eskf")
     g.x[:], g.P[:] = f.x, f.P
@@ -242,8 +242,8 @@ def test_iterated_eskf_gnss_pos_is_the_eskf_update():
 
 
 def test_iterated_eskf_mag_with_a_large_heading_error_reaches_the_map():
-    from estimator.iterated_eskf import EskfIterated
     from estimator.rts import eskf_minus, eskf_plus
+    from tests.iterated_eskf import EskfIterated
     f, rng = eskf_pair(1, yaw_err=0.4)
     L = f.layout
     xbar, P = np.array(f.x), np.array(f.P)

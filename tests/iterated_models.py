@@ -1,4 +1,8 @@
-"""Manifolds and measurement models for the iterated update (iterated.py), each with its driver.
+"""Toy manifolds and measurement models for the iterated update (estimator/iterated.py), each with its driver.
+
+Test code only (tests/test_iterated.py, and ``jr_inv`` for tests/iterated_eskf.py, the dense
+iterated ESKF). The filter's own iterated update (``--filter iekf``) is estimator/iekf_kernels.py;
+the piece it shares with these toys, ``quat_log_s``, lives in estimator/so3.py.
 
 Manifolds (``plus(x, dx, alpha, lay, out)``, ``minus(x, x0, lay, d, A)``):
   * ``rn``: ℝⁿ, ⊞ = +, ⊟ = −, A = I;
@@ -16,7 +20,7 @@ Models (``model(x, z, prm, r, H)``, r = z − h(x), H = ∂h(x ⊞ δ)/∂δ):
 import numpy as np
 from numba import njit
 
-from .iterated import (
+from estimator.iterated import (
     IT_EVAL,
     ST_ACCEPTED,
     ST_ALPHA,
@@ -32,7 +36,7 @@ from .iterated import (
     it_start,
     make_opts,
 )
-from .so3 import quat_exp_s, quat_mul_s, quat_rot_s
+from estimator.so3 import quat_exp_s, quat_log_s, quat_mul_s, quat_rot_s
 
 
 # ------------------------------------------------------------------------ manifolds
@@ -49,19 +53,6 @@ def rn_minus(x, x0, lay, d, A):
         d[i] = x[i] - x0[i]
         for j in range(n):
             A[i, j] = A.dtype.type(1.0) if i == j else A.dtype.type(0.0)
-
-
-@njit(cache=True)
-def quat_log_s(like, w, x, y, z):
-    """Log(q) of a unit quaternion as a tuple (rad), shortest rotation."""
-    if w < 0:
-        w, x, y, z = -w, -x, -y, -z
-    nv = np.sqrt(x * x + y * y + z * z)
-    if nv < like.dtype.type(1e-7):
-        k = like.dtype.type(2.0) / w
-    else:
-        k = like.dtype.type(2.0) * np.arctan2(nv, w) / nv
-    return k * x, k * y, k * z
 
 
 @njit(cache=True)
