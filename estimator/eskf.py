@@ -187,6 +187,7 @@ class Eskf(NavStateViews):
         if not (int(c.iekf_max_iter) >= 1 and c.iekf_tol >= 0.0 and c.iekf_lm_tau > 0.0):
             raise ValueError("iekf_max_iter must be ≥ 1, iekf_tol ≥ 0 and iekf_lm_tau > 0")
         p[PRM["iterated"]] = 1.0 if c.iterated else 0.0
+        self._iterated = 1 if c.iterated else None     # compiles the iterated update in (eskf_kernels)
         p[PRM["iekf_max_iter"]] = int(c.iekf_max_iter)
         p[PRM["iekf_tol"]] = c.iekf_tol
         p[PRM["iekf_mode"]] = IEKF_MODES[c.iekf_mode]
@@ -200,7 +201,7 @@ class Eskf(NavStateViews):
         """One IMU sample (sample time, gyro rad/s, accel m/s², body FRD). < 0: rejected."""
         if type(gyro_b_rps) is not np.ndarray or type(accel_b_mps2) is not np.ndarray:
             gyro_b_rps, accel_b_mps2 = np.asarray(gyro_b_rps, float), np.asarray(accel_b_mps2, float)
-        return K.eskf_imu(self._fb, self._ib, t_us, gyro_b_rps, accel_b_mps2)
+        return K.eskf_imu(self._fb, self._ib, t_us, gyro_b_rps, accel_b_mps2, self._iterated)
 
     def push(self, kind: str, t_us: int, z, var) -> int:
         """Queue measurement ``kind`` sampled at ``t_us`` with values z and variances var."""
@@ -262,7 +263,7 @@ def predict_direct(f: Eskf, gyro_b_rps, accel_b_mps2, dt_s: float) -> None:
 def fuse_direct(f: Eskf, kind: str, t_us: int, z, var) -> int:
     """Fuse one measurement into ``f.x, f.P`` at once (tests, bench). Returns the FUSE_* code."""
     z, var, _ = f._meas(kind, z, var)
-    return K.eskf_fuse_packed(f._fb, f._ib, MEAS[kind], t_us, z, var)
+    return K.eskf_fuse_packed(f._fb, f._ib, MEAS[kind], t_us, z, var, f._iterated)
 
 
 def run_batch(f: Eskf, t_imu, imu, meas=()) -> int:
@@ -281,4 +282,4 @@ def run_batch(f: Eskf, t_imu, imu, meas=()) -> int:
         m_z[i, :m_dim[i]] = m[3]
         m_r[i, :m_dim[i]] = m[4]
     return K.eskf_run_batch_packed(f._fb, f._ib, np.asarray(t_imu, np.int64), np.asarray(imu, f.dtype), m_at,
-                                   m_kind, m_t, m_z, m_r, m_dim)
+                                   m_kind, m_t, m_z, m_r, m_dim, f._iterated)

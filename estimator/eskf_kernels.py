@@ -82,6 +82,12 @@ ACC_LEN = 7          # Σω (3), Σf (3), Σdt
 
 WORK_ROWS = 41       # rows of the plain update; the iterated update's rows follow (iekf_kernels.it_rows)
 
+# ``iterated``, the last argument of the kernels that can fuse, selects what is compiled, not what
+# runs: None compiles the single-step update only (numba prunes ``iterated is not None`` on a None
+# argument before typing, so iekf_fuse and its ~15 kernels are never compiled for the plain
+# ESKF); an int compiles the iterated update in, and prm[iterated] chooses it at run time.
+# Eskf passes None unless its config is iterated.
+
 
 def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
     """Shape of the 2-D float work buffer for an n-state filter with nx nominal values (row blocks,
@@ -113,9 +119,11 @@ def _dt_s(like, dt_us):
 # --------------------------------------------------------------------------------------------
 # nominal propagation
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _kahan_add(x, i, c, j, inc):
-    """x[i] += inc with the running compensation in c[j] (Kahan): the lost low part is kept."""
+    """x[i] += inc with the running compensation in c[j] (Kahan): the lost low part is kept.
+
+    Inlined: called with a constant ``j``, numba would compile one specialisation per literal."""
     yk = inc - c[j]
     tk = x[i] + yk
     c[j] = (tk - x[i]) - yk
@@ -335,19 +343,19 @@ def cov_predict(P, x, lay, prm, w0, w1, w2, f0, f1, f2, dt, A):
 # one fusion
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
-def fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max):
+def fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated):
     """Build the model for measurement ``kind``, run the shared update, inject on success.
 
     With ``prm[iterated]`` set, nonlinear models go through the iterated update instead
     (iekf_kernels.py: same gate, status record and Joseph form). Scratch: ``wk`` (see _work_views,
     the iterated rows after them), ``hcols`` (second half: the iterated update's) and row 0 of
-    ``Pw`` for dx = K y.
+    ``Pw`` for dx = K y. ``iterated``: None or an int, see WORK_ROWS.
     """
     if kind < MEAS_GNSS_POS or kind > MEAS_MAG:
         return -1
     HP, Kt, Bt, S, G, Hc, R, u, y = _work_views(wk)
     dx = Pw[0]
-    if prm[PRM_ITERATED] > x.dtype.type(0.5) and iekf_applies(kind, prm):
+    if iterated is not None and prm[PRM_ITERATED] > x.dtype.type(0.5) and iekf_applies(kind, prm):
         return iekf_fuse(x, P, prm, lay, st, wk[WORK_ROWS:], hcols, hcols[MAX_HCOLS:], kind, t_us, z, r,
                          prm[PRM_GATE0 + kind], var_min, var_max, HP, Kt, Bt, S, G, Hc, R, u, y, dx)
     return fuse_plain(x, P, prm, lay, st, hcols, kind, t_us, z, r, prm[PRM_GATE0 + kind], var_min, var_max,
@@ -424,7 +432,7 @@ def _repropagate(x, xo, lay, prm, iv, imu_t, imu_d):
 
 
 @njit(cache=True)
-def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, var_min, var_max, t):
+def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, var_min, var_max, t, iterated):
     """Fuse every queued measurement with sample time ≤ t, oldest first; returns how many."""
     n = 0
     while iv[IV_MQ_MIN] <= t:
@@ -434,7 +442,7 @@ def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols
             break
         _flush_cov(x, P, Pw, lay, prm, iv, acc)
         fuse_one(x, P, Pw, prm, lay, st, wk, hcols, mq_k[best], mq_t[best], mq_z[best], mq_r[best],
-                 var_min, var_max)
+                 var_min, var_max, iterated)
         mq_k[best] = -1
         iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
         n += 1
@@ -443,7 +451,7 @@ def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols
 
 @njit(cache=True)
 def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-              st, wk, hcols, var_min, var_max, t_us, g0, g1, g2, a0, a1, a2):
+              st, wk, hcols, var_min, var_max, t_us, g0, g1, g2, a0, a1, a2, iterated):
     """Accept one IMU sample (sample time t_us, gyro rad/s, accel m/s², body FRD).
 
     Returns the number of fusions attempted at the horizon (≥ 0), or −1 if the sample was
@@ -538,10 +546,10 @@ def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, m
                 if t_cur >= ts:
                     break
                 nfused += _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
-                                    var_min, var_max, t_cur)
+                                    var_min, var_max, t_cur, iterated)
         iv[IV_T_HOR] = ts
         nfused += _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
-                            var_min, var_max, ts)
+                            var_min, var_max, ts, iterated)
     if nfused > 0:
         _repropagate(x, xo, lay, prm, iv, imu_t, imu_d)
     return nfused
@@ -603,14 +611,14 @@ def eskf_predict_batch(x, P, Pw, prm, lay, imu, dt):
 
 
 @njit(cache=True)
-def eskf_fuse_now(x, P, Pw, prm, lay, st, wk, hcols, var_min, var_max, kind, t_us, z, r):
+def eskf_fuse_now(x, P, Pw, prm, lay, st, wk, hcols, var_min, var_max, kind, t_us, z, r, iterated):
     """Fuse one measurement into (x, P) immediately (no delay handling). Returns the FUSE_* code."""
-    return fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max)
+    return fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated)
 
 
 @njit(cache=True)
 def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-                   st, wk, hcols, var_min, var_max, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim):
+                   st, wk, hcols, var_min, var_max, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
     """Run len(t_imu) IMU steps in one compiled call (replay, benchmarks, allocation tests).
 
     Measurement j is queued just before IMU step ``m_at[j]`` (its arrival), with sample time
@@ -625,7 +633,7 @@ def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq
             j += 1
         r = eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
                       st, wk, hcols, var_min, var_max, t_imu[k],
-                      imu[k, 0], imu[k, 1], imu[k, 2], imu[k, 3], imu[k, 4], imu[k, 5])
+                      imu[k, 0], imu[k, 1], imu[k, 2], imu[k, 3], imu[k, 4], imu[k, 5], iterated)
         if r > 0:
             total += r
     return total
@@ -667,13 +675,13 @@ def _unpack_nonrt(fb, ib):
 
 
 @njit(cache=True, _nrt=False)
-def eskf_imu(fb, ib, t_us, gyro, accel):
+def eskf_imu(fb, ib, t_us, gyro, accel, iterated):
     """``eskf_step`` on the packed buffers: one IMU sample (µs; gyro rad/s, accel m/s², body FRD,
     3-vectors of any float dtype, cast to the filter dtype inside)."""
     x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax = \
         _unpack_nonrt(fb, ib)
     return eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax,
-                     t_us, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2])
+                     t_us, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2], iterated)
 
 
 _fv, _fm, _iv = fvec_nonrt, fmat_nonrt, ivec_nonrt     # short names for the entry points below
@@ -708,19 +716,19 @@ def eskf_predict_batch_packed(fb, ib, imu, dt):
 
 
 @njit(cache=True, _nrt=False)
-def eskf_fuse_packed(fb, ib, kind, t_us, z, r):
+def eskf_fuse_packed(fb, ib, kind, t_us, z, r, iterated):
     """``eskf_fuse_now`` on the packed buffers: fused at once, no delay handling. z, r: the
     measurement's values and variances in the filter dtype (length ≥ its dimension)."""
     x = _fv(fb, ib, S_X)
     return fuse_one(x, _fm(fb, ib, S_P), _fm(fb, ib, S_PW), _fv(fb, ib, S_PRM), _iv(ib, S_LAY),
                     status_view(_iv(ib, S_ST), x), _fm(fb, ib, S_WK), _iv(ib, S_HC), kind, t_us, z, r,
-                    _fv(fb, ib, S_VMIN), _fv(fb, ib, S_VMAX))
+                    _fv(fb, ib, S_VMIN), _fv(fb, ib, S_VMAX), iterated)
 
 
 @njit(cache=True, _nrt=False)
-def eskf_run_batch_packed(fb, ib, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim):
+def eskf_run_batch_packed(fb, ib, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
     """``eskf_run_batch`` on the packed buffers."""
     x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax = \
         _unpack_nonrt(fb, ib)
     return eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
-                          vmin, vmax, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim)
+                          vmin, vmax, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated)

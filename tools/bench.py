@@ -147,7 +147,7 @@ def bench_kernels(quick: bool = False) -> list[dict]:
             assert fuse_direct(f, "gnss_pos", 0, z3, huge) == 0
 
             def upd():
-                K.eskf_fuse_packed(fb, ib, MEAS_GNSS_POS, 0, z3, huge)
+                K.eskf_fuse_packed(fb, ib, MEAS_GNSS_POS, 0, z3, huge, None)
             uus = _median_us(upd, n_calls)
             case("eskf22_gnss_pos_update", "per_call", 22, uus, "filterpy.KalmanFilter.update (z=3, Joseph)",
                  filterpy_upd_us)
