@@ -3,11 +3,14 @@ PYTHON ?= $(shell command -v python3.11 || command -v python3)
 VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+# the default filter's numba kernels, compiled once into this checkout's cache (again after kernel edits)
+WARM   := $(VENV)/.kernels-warm
+KERNEL_SRC := $(wildcard estimator/*.py estimator/models/*.py)
 ARGS   ?=
 
 .PHONY: run test lint bench clean clean-cache setup
 
-setup: $(STAMP)
+setup: $(STAMP) $(WARM)
 
 $(STAMP): pyproject.toml
 	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -15,10 +18,14 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	@touch $(STAMP)
 
-run: $(STAMP)
+$(WARM): $(STAMP) $(KERNEL_SRC)
+	$(BIN)/python -m tools.compile_notice eskf float64
+	@touch $(WARM)
+
+run: setup
 	$(BIN)/kfsitl run $(ARGS)
 
-test: $(STAMP)
+test: setup
 	$(BIN)/python -m pytest $(ARGS)
 
 lint: $(STAMP)
@@ -30,6 +37,7 @@ bench: $(STAMP)
 
 clean-cache:
 	find . -path ./.venv -prune -o -name '*.nbi' -print -o -name '*.nbc' -print | xargs rm -f
+	rm -f $(WARM)
 
 clean: clean-cache
 	rm -rf $(VENV) runs .pytest_cache

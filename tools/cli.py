@@ -216,6 +216,7 @@ def cmd_run(args) -> int:
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
+    from tools.compile_notice import warm_kernels
     from tools.report import write_outputs
 
     def progress(frac: float) -> None:
@@ -240,6 +241,7 @@ def cmd_run(args) -> int:
     from links.hil_mapping import LinkSetupError
     from links.zenoh_link import ZenohError
 
+    warm_kernels(args.filter, args.dtype, quiet=args.quiet)     # first-use compile: visible, not in "start-up"
     try:
         res = run(cfg)
     except (ZenohError, LinkSetupError) as e:

@@ -134,6 +134,8 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
                     mavlink_out=None, quiet=True, target_scale=args.target_scale, budgets=budgets)
     print(f"kfsitl profile: scenario {sc['name']}, filter {args.filter}, seed {args.seed}, "
           f"target scale {args.target_scale:g}, budgets {budgets.source}", flush=True)
+    from tools.compile_notice import warm_kernels
+    warm_kernels(args.filter, cfg.dtype)        # first-use compile: visible, outside the profiled run
     try:
         res = run(cfg)
     except BudgetError as e:
