@@ -87,6 +87,11 @@ WORK_ROWS = 41       # rows of the plain update; the iterated update's rows foll
 # argument before typing, so iekf_fuse and its ~15 kernels are never compiled for the plain
 # ESKF); an int compiles the iterated update in, and prm[iterated] chooses it at run time.
 # Eskf passes None unless its config is iterated.
+# Compile time: numba re-optimises every callee's code again inside each compiled caller (it links
+# the callees' modules in and runs the whole LLVM pipeline per dispatcher), so each level of thin
+# wrappers (_fuse_due, _unpack_nonrt, iekf_kernels.fuse_plain and _model) costs a full pass over
+# everything below it; those are inlined at the numba IR level instead. fuse_one stays a compiled
+# function: the pruning of ``iterated`` happens there, on its own argument.
 
 
 def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
@@ -431,7 +436,7 @@ def _repropagate(x, xo, lay, prm, iv, imu_t, imu_d):
         t_prev = imu_t[s]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # a thin loop: one compiled level fewer (see WORK_ROWS)
 def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, var_min, var_max, t, iterated):
     """Fuse every queued measurement with sample time ≤ t, oldest first; returns how many."""
     n = 0
@@ -663,7 +668,7 @@ def unpack(fb, ib):
             fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN), fvec(fb, ib, S_VMAX))
 
 
-@njit(cache=True, _nrt=False)
+@njit(cache=True, _nrt=False, inline="always")   # views only: one compiled level fewer
 def _unpack_nonrt(fb, ib):
     """``unpack`` with the intrinsic views: for the ``_nrt=False`` entry points only."""
     x = fvec_nonrt(fb, ib, S_X)

@@ -124,7 +124,7 @@ def iekf_applies(kind, prm):
     return kind >= 0 and kind <= 3
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # a thin switch: one compiled level fewer
 def _model(kind, x, lay, prm, z, y, Hc, hcols, R):
     if kind == MEAS_GNSS_POS:
         return gnss_pos_model(x, lay, prm, z, y, Hc, hcols, R)
@@ -293,7 +293,7 @@ def _lin_cost(L, n, d, uu, y, Hc, hcols, nh, r, m, e, tmp):
 # --------------------------------------------------------------------------------------------
 # the iterated fusion
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline="always")   # thin: one compiled level fewer (eskf_kernels WORK_ROWS)
 def fuse_plain(x, P, prm, lay, st, hcols, kind, t_us, z, r, gate, var_min, var_max,
                HP, Kt, Bt, S, G, Hc, R, u, y, dx):
     """The ESKF's single-step fusion of measurement ``kind`` (0–3: GNSS position / velocity, baro,
