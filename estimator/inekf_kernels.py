@@ -458,7 +458,7 @@ def nominal_step(x, xc, lay, prm, g0, g1, g2, a0, a1, a2, dt):
     x[ia + 3] = nz / nrm
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # called with constant slots: no per-literal compiles
 def _kahan(x, i, c, j, inc):
     """x[i] += inc, compensated: c[j] keeps the low-order part lost by the last addition."""
     y = inc - c[j]
@@ -658,7 +658,7 @@ def _put_neg_skew(Hc, c, a0, a1, a2):
     Hc[2, c + 2] = zero
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # called with constant slots: no per-literal compiles
 def _put_eye(Hc, hcols, c, e0):
     zero = Hc.dtype.type(0.0)
     one = Hc.dtype.type(1.0)

@@ -306,7 +306,7 @@ class Mekf:
         K.mekf_start(self.x, self.iv, self.acc, self.hist_t, self.hist_q, self.hist_a, self.lay, int(t_us))
 
     def warmup(self) -> None:
-        """Compile every kernel for this dtype on a scratch copy (no state is touched)."""
+        """Compile every kernel the firmware uses for this dtype on a scratch copy (no state is touched)."""
         s = Mekf(self.cfg, self.dtype)
         f = np.array([0.0, 0.0, -self.cfg.gravity_mps2])
         z3 = np.zeros(3)
@@ -329,12 +329,7 @@ class Mekf:
         s.push("gravity", 42_000, f, 0.25)
         s.imu(60_000, z3, f)
         s.imu(200_000, z3, f)                                     # a time jump
-        n = 4
-        t = np.arange(n, dtype=np.int64) * 1000 + 300_000
-        g = np.zeros((n, 3), self.dtype)
-        a = np.tile(f, (n, 1)).astype(self.dtype)
-        s.run_batch(t, g, a)
-        s.run_batch(t + 10_000, g, a, np.zeros((n, 4), self.dtype))
+        # run_batch is left out: the firmware never calls it (replay and the bench compile it on use)
 
     # ---------------------------------------------------------------- read-only views
     def _ro(self, a):
