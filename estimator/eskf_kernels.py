@@ -560,7 +560,7 @@ def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, m
     return nfused
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # under eskf_push: one compiled level fewer
 def eskf_push_meas(iv, mq_t, mq_k, mq_z, mq_r, kind, t_us, z, r, m):
     """Queue a measurement with its sample time. Returns 0, or a negative reject code."""
     if kind < 0 or kind > 5 or m < 1 or m > MAX_MEAS_DIM:
@@ -577,7 +577,7 @@ def eskf_push_meas(iv, mq_t, mq_k, mq_z, mq_r, kind, t_us, z, r, m):
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # under eskf_start_packed: one compiled level fewer
 def eskf_start(x, xo, P, prm, lay, iv, imu_t, imu_d, mq_t, mq_k, t_us):
     """Mark the filter initialised with its state valid at sample time t_us (the horizon).
 
