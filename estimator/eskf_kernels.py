@@ -88,10 +88,11 @@ WORK_ROWS = 41       # rows of the plain update; the iterated update's rows foll
 # ESKF); an int compiles the iterated update in, and prm[iterated] chooses it at run time.
 # Eskf passes None unless its config is iterated.
 # Compile time: numba re-optimises every callee's code again inside each compiled caller (it links
-# the callees' modules in and runs the whole LLVM pipeline per dispatcher), so each level of thin
-# wrappers (_fuse_due, _unpack_nonrt, iekf_kernels.fuse_plain and _model) costs a full pass over
-# everything below it; those are inlined at the numba IR level instead. fuse_one stays a compiled
-# function: the pruning of ``iterated`` happens there, on its own argument.
+# the callees' modules in and runs the whole LLVM pipeline once per compiled function), so each
+# level of wrappers costs a full pass over everything below it. The functions with a single
+# compiled caller (eskf_step in eskf_imu, _fuse_due, _unpack_nonrt, eskf_push_meas, eskf_start,
+# iekf_kernels.fuse_plain and _model) are inlined at the numba IR level instead. fuse_one stays
+# a compiled function: the pruning of ``iterated`` happens there, on its own argument.
 
 
 def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
@@ -454,7 +455,7 @@ def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols
     return n
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # compiled inside eskf_imu (and eskf_run_batch): one level fewer
 def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
               st, wk, hcols, var_min, var_max, t_us, g0, g1, g2, a0, a1, a2, iterated):
     """Accept one IMU sample (sample time t_us, gyro rad/s, accel m/s², body FRD).

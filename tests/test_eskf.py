@@ -262,7 +262,8 @@ IR_SCRIPT = textwrap.dedent("""
         f.imu(k * 1000, np.zeros(3), np.array([0, 0, -9.80665]))
     predict_direct(f, np.zeros(3), np.array([0, 0, -9.80665]), 0.001)
     bad = []
-    for kern in (K.eskf_step, K.eskf_predict):
+    # (eskf_step is inlined into eskf_imu, checked below; fuse_one is the fusion it calls)
+    for kern in (K.fuse_one, K.eskf_predict):
         sig = [s for s in kern.nopython_signatures if str(s.args[0].dtype) == "float32"][0]
         arrays = [str(a.dtype) for a in sig.args if isinstance(getattr(a, "dtype", None), nbtypes.Float)]
         assert arrays and all(t == "float32" for t in arrays), arrays
