@@ -64,7 +64,7 @@ def test_cold_warmup_compiles_only_the_used_kernels_once_and_says_so(cache_dir):
     eskf = res["eskf"]
     ours = [(m, n, a) for m, n, a in eskf["compiled"] if m.startswith("estimator.")]
     names = {n for m, n, a in ours}
-    assert {"eskf_imu", "eskf_step", "fuse_one", "nav_snapshot"} <= names, sorted(names)   # the chain is seen
+    assert {"eskf_imu", "fuse_one", "kalman_update", "nav_snapshot"} <= names, sorted(names)   # the chain is seen
     # the plain ESKF does not compile the iterated update
     assert not ITERATED_ONLY & names, sorted(ITERATED_ONLY & names)
     # one signature per kernel: no per-literal or per-layout specialisations
