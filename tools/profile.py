@@ -138,6 +138,8 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
     print(f"kfsitl profile: scenario {sc['name']}, {duration_s:g} s, filter {args.filter}, seed {seed} "
           f"({seed_source}), sensor profile {sc['sensor_profile']}, target scale {args.target_scale:g}, "
           f"budgets {budgets.source}", flush=True)
+    from tools.compile_notice import warm_kernels
+    warm_kernels(args.filter, cfg.dtype)        # first-use compile: visible, outside the profiled run
     try:
         res = run(cfg)
     except BudgetError as e:

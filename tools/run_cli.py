@@ -173,7 +173,9 @@ def cmd_run(args) -> int:
               f"links {mapping}, sensor profile {sc['sensor_profile']}, out {out}", flush=True)
     from links.hil_mapping import LinkSetupError
     from links.zenoh_link import ZenohError
+    from tools.compile_notice import warm_kernels
 
+    warm_kernels(args.filter, args.dtype, quiet=args.quiet)     # first-use compile: visible, not in "start-up"
     try:
         with ctrl_c:
             res = run(cfg)
