@@ -38,6 +38,7 @@ bench: $(STAMP)
 
 clean-cache:
 	find . -path ./.venv -prune -o -name '*.nbi' -print -o -name '*.nbc' -print | xargs rm -f
+	rm -rf .numba_cache
 	rm -f $(WARM)
 
 clean: clean-cache

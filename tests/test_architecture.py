@@ -121,3 +121,34 @@ def test_the_cycle_finder_finds_a_cycle():
     for importer, imported in (("p.a", "p.b"), ("p.b", "p.c"), ("p.c", "p.a"), ("p.d", "p.a")):
         g.add_import(importer=importer, imported=imported)
     assert _import_cycles(g, set(g.modules)) == [["p.a", "p.b", "p.c"]]
+
+
+def test_kernel_cache_is_keyed_by_the_estimator_sources(tmp_path):
+    """numba's cache only checks the kernel's own file: the cache folder must change with any source."""
+    import estimator
+
+    pkg = tmp_path / "estimator"
+    shutil.copytree(ROOT / "estimator", pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    d0 = estimator.kernel_cache_dir(pkg)
+    assert d0.parent == tmp_path / ".numba_cache" and d0 == estimator.kernel_cache_dir(pkg)
+    update = pkg / "update.py"                 # a callee file, not the file of the ESKF's kernels
+    update.write_text(update.read_text() + "\n# edit\n")
+    d1 = estimator.kernel_cache_dir(pkg)
+    assert d1 != d0
+    update.write_text(update.read_text().removesuffix("\n# edit\n"))
+    assert estimator.kernel_cache_dir(pkg) == d0          # switching back finds the old cache
+
+
+def test_kernels_cache_into_the_keyed_folder_unless_numba_cache_dir_is_set(tmp_path):
+    import os
+
+    code = ("import estimator.eskf_kernels, numba.core.config as c, estimator as e; "
+            "print(c.CACHE_DIR); print(e.kernel_cache_dir())")
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,
+                         check=True).stdout.split()
+    assert out[0] == out[1] and "/.numba_cache/" in out[0]
+    env["NUMBA_CACHE_DIR"] = str(tmp_path)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,
+                         check=True).stdout.split()
+    assert out[0] == str(tmp_path)
