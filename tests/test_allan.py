@@ -104,7 +104,7 @@ def test_kfsitl_allan_says_what_an_off_profile_term_means(capsys):
     (["--hours", "x"], "--hours: expected a number of hours"),
     (["--hours", "0.01"], "at least 120 s"),
     (["--profile", "nope", "--hours", "0.05"], "unknown sensor profile 'nope'"),
-    (["--json", "/nonexistent-dir/a.json", "--hours", "0.05"], "cannot write --json file"),
+    (["--json", "/nonexistent-dir/a.json", "--hours", "0.05"], "cannot write --json '/nonexistent-dir/a.json'"),
 ])
 def test_kfsitl_allan_bad_input_is_one_line(args, needle):
     from tests.conftest import kfsitl
