@@ -42,14 +42,18 @@ def _fly(fw: Firmware, imu: DirectLink, can: DroneCanLink, duration_s: float) ->
     p_pa = _pressure_pa(HOME[2])
     gnss_latency_us = 100_000
     fixes = []
+    # a little sensor noise: bit-identical repeats are what a stuck sensor sends (data_validator.py)
+    rng = np.random.default_rng(7)
     fw.start(1000)
     for t in range(1000, int(duration_s * 1e6) + 1, 1000):
         imu.send(t, ImuSample(t, np.zeros(3), accel_b.copy()))
         if t % 20_000 == 0:
-            can.send(t, MagSample(t, mag_b.copy(), stamped=False))
-            can.send(t + 500, BaroSample(t, p_pa, 15.0, stamped=False))
+            can.send(t, MagSample(t, mag_b + rng.normal(0.0, 0.002, 3), stamped=False))
+            can.send(t + 500, BaroSample(t, p_pa + rng.normal(0.0, 1.0), 15.0, stamped=False))
         if t % 100_000 == 0:
-            fixes.append(GnssFix(t, HOME[0], HOME[1], HOME[2], np.zeros(3), 3, 12, 0.6, 0.9, 0.15))
+            dlat, dlon = rng.normal(0.0, 1e-7, 2)          # ~1 cm
+            fixes.append(GnssFix(t, HOME[0] + dlat, HOME[1] + dlon, HOME[2] + rng.normal(0.0, 0.05),
+                                 np.zeros(3) + rng.normal(0.0, 0.01, 3), 3, 12, 0.6, 0.9, 0.15))
         while fixes and fixes[0].t_us + gnss_latency_us <= t:
             f = fixes.pop(0)
             can.send(f.t_us + gnss_latency_us, f)
