@@ -54,3 +54,28 @@ class ErrorTruthLog:
         tk = np.asarray(self._t, float)
         ek = np.asarray(self._e)
         return np.column_stack([np.interp(np.asarray(t_us, float), tk, ek[:, j]) for j in range(ek.shape[1])])
+
+    def arrays(self) -> dict:
+        """Everything NEES reads, as arrays: block-end ``t_us`` and errors (n, 13), the 1 ms trajectory."""
+        if self._blocks:
+            t, q, v, p = self.trajectory()
+        else:
+            t, q, v, p = np.zeros(0, np.int64), np.zeros((0, 4)), np.zeros((0, 3)), np.zeros((0, 3))
+        return {"t_us": np.asarray(self._t, np.int64), "values": np.asarray(self._e, np.float64).reshape(-1, 13),
+                "baro_offset_pa": self.baro_offset_pa, "home_alt_m": self.home_alt_m,
+                "trajectory": (np.asarray(t, np.int64), q, v, p)}
+
+
+class RecordedErrorTruth(ErrorTruthLog):
+    """An ``ErrorTruthLog`` read back from a recorded sensor stream (hil/sensor_stream.py): complete, frozen."""
+
+    def __init__(self, t_us, values, baro_offset_pa: float, home_alt_m: float, trajectory: tuple):
+        self.sensors = None
+        self.baro_offset_pa = float(baro_offset_pa)
+        self.home_alt_m = float(home_alt_m)
+        self._t = [int(x) for x in t_us]
+        self._e = list(np.asarray(values, np.float64))
+        self._blocks = [tuple(trajectory)]
+
+    def after_block(self, tb) -> None:
+        raise RuntimeError("a recorded error truth is complete: nothing is appended")

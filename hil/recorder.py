@@ -13,7 +13,6 @@ import numpy as np
 
 from firmware_sim.firmware import SNAP, SNAP_LEN
 
-from .error_truth import ErrorTruthLog
 from .external_truth import NEES_OFF_NOTE, ExternalTruth
 from .truth import quat_to_euler_zyx
 
@@ -22,7 +21,10 @@ CONSISTENCY_PERIOD_US = 100_000   # 10 Hz NEES epochs
 
 
 class Recorder:
-    def __init__(self, n_ticks: int, tick_us: int, fw, lk, home, sensors, *, consistency: bool, smooth: bool):
+    def __init__(self, n_ticks: int, tick_us: int, fw, ext_truth: ExternalTruth | None, error_truth, *,
+                 consistency: bool, smooth: bool):
+        """``ext_truth``: an external simulator's truth rows (hil_tcp) or None; ``error_truth``: the sensors'
+        ``ErrorTruthLog`` (fed by ``after_block``) or a recorded, complete one (a replay never calls it)."""
         n = self.n_rows = n_ticks * tick_us // LOG_PERIOD_US
         self.t_us = np.zeros(n, np.int64)
         self.tr_q = np.zeros((n, 4))
@@ -33,10 +35,10 @@ class Recorder:
         self.i = 0
         self.fw = fw
         self._snapshot = fw.snapshot
-        self.ext_truth = ExternalTruth.for_links(lk, home, n)    # None unless hil_tcp
+        self.ext_truth = ext_truth                               # None unless hil_tcp
         self.input_log = fw.open_input_log() if smooth else None
         self.state_log = fw.open_state_log(n_ticks * tick_us // CONSISTENCY_PERIOD_US + 1) if consistency else None
-        self.truth_log = ErrorTruthLog(sensors) if self.state_log is not None else None
+        self.truth_log = error_truth if self.state_log is not None else None
 
     def after_block(self, tb) -> None:
         if self.truth_log is not None:

@@ -32,9 +32,12 @@ from firmware_sim.firmware import Firmware, FirmwareConfig
 from links.hil_mapping import MAPPINGS, build_links, channel_from_table
 from links.mavlink_out import MAV_TYPE_FIXED_WING, MAV_TYPE_QUADROTOR
 
+from .error_truth import ErrorTruthLog
+from .external_truth import ExternalTruth
 from .plant_worker import open_plant, resolve_mode
 from .recorder import LOG_PERIOD_US, Recorder
 from .scenario import ScenarioError
+from .sensor_stream import SensorStream, StreamRecorder
 from .sensors import SensorSuite, load_profile, rng_stream
 
 BLOCK = 1000           # plant ticks per block
@@ -72,6 +75,8 @@ class RunConfig:
     zenoh_fallback: bool = False           # listen endpoint in use: fall back to a free port (CLI default)
     plant: str = "auto"                    # plant in a worker process | inline | auto (process with ≥ 2 CPUs)
     stop: object = None                    # callable() -> bool, asked once per block: True ends the run early
+    record_sensors: Path | None = None     # write what reached the firmware's ports here (hil/sensor_stream.py)
+    sensors: object = None                 # hil.sensor_stream.SensorStream: replay it instead of plant + links
 
 
 @dataclass
@@ -131,9 +136,12 @@ class _Rig:
     plant: object
     plant_mode: str
     blocks: list
-    sensors: SensorSuite
+    sensors: SensorSuite | None
     lk: object
     fw: Firmware
+    inputs: dict                 # the firmware's inputs derived by the harness (see _firmware)
+    srec: StreamRecorder | None = None    # --record-sensors
+    stream: SensorStream | None = None    # --sensors: the replayed stream (no plant, sensors, links)
 
 
 def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
@@ -141,6 +149,9 @@ def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
     # ---- plant and sensors (hil side) ----
     # c172x, F450 or static, by the scenario's vehicle; a worker process loads and trims it while
     # the firmware below compiles its kernels
+    if cfg.record_sensors is not None and (cfg.links or (sc.get("links") or {}).get("mapping")) == "hil_tcp":
+        raise ScenarioError("--record-sensors: the hil_tcp mapping's truth is the external simulator's; "
+                            "record the default, hil or zenoh mapping")
     blocks = [BLOCK] * (n_ticks // BLOCK) + ([n_ticks % BLOCK] if n_ticks % BLOCK else [])
     try:
         plant_mode = resolve_mode(cfg.plant)
@@ -161,17 +172,30 @@ def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
     lk = _build_links(cfg, sc, profile)
 
     # ---- firmware: knows the links' receive ports, never the plant ----
-    fw = Firmware(FirmwareConfig(
-        home=home, filter=cfg.filter, dtype=cfg.dtype, mag_ned_gauss=tuple(m_ned),
-        gnss_latency_us=sensors.gnss.latency_us, gnss_gm_fraction=profile["gnss"]["gm_variance_fraction"],
+    inputs = {"home": list(home), "mag_ned_gauss": [float(x) for x in m_ned],
+              "gnss_latency_us": int(sensors.gnss.latency_us),
+              "gnss_gm_fraction": float(profile["gnss"]["gm_variance_fraction"]),
+              "sensor_nominal_latency_us": int(lk.sensor_nominal_latency_us),
+              "mav_type": VEHICLE_MAV_TYPE[sc["vehicle"]]}
+    srec = StreamRecorder(lk.imu_rx, lk.sensor_rx, sensors) if cfg.record_sensors is not None else None
+    imu_rx, sensor_rx = (srec.imu_rx, srec.sensor_rx) if srec is not None else (lk.imu_rx, lk.sensor_rx)
+    fw = _firmware(cfg, inputs, imu_rx, sensor_rx)
+    return _Rig(plant, plant_mode, blocks, sensors, lk, fw, inputs, srec)
+
+
+def _firmware(cfg: RunConfig, inputs: dict, imu_rx, sensor_rx) -> Firmware:
+    """The firmware on two receive ports; ``inputs``: what the harness derived for it (home, world field,
+    GNSS latency and Gauss-Markov share, the links' nominal latency, MAV_TYPE), recorded in a sensor stream."""
+    return Firmware(FirmwareConfig(
+        home=tuple(inputs["home"]), filter=cfg.filter, dtype=cfg.dtype, mag_ned_gauss=tuple(inputs["mag_ned_gauss"]),
+        gnss_latency_us=inputs["gnss_latency_us"], gnss_gm_fraction=inputs["gnss_gm_fraction"],
         mavlink_out=cfg.mavlink_out, tlog_path=Path(cfg.out_dir) / "telemetry.tlog" if cfg.out_dir else None,
         mavlink_key=cfg.mavlink_key, params=cfg.params, zenoh_listen=cfg.zenoh_listen,
         zenoh_connect=cfg.zenoh_connect, zenoh_vehicle=cfg.zenoh_vehicle, zenoh_fallback=cfg.zenoh_fallback,
         realtime=cfg.realtime, target_scale=cfg.target_scale, budgets=cfg.budgets,
-        gnss_fuse_at_arrival=cfg.gnss_fuse_at_arrival, sensor_nominal_latency_us=lk.sensor_nominal_latency_us,
-        mav_type=VEHICLE_MAV_TYPE[sc["vehicle"]]),
-        lk.imu_rx, lk.sensor_rx)
-    return _Rig(plant, plant_mode, blocks, sensors, lk, fw)
+        gnss_fuse_at_arrival=cfg.gnss_fuse_at_arrival, sensor_nominal_latency_us=inputs["sensor_nominal_latency_us"],
+        mav_type=inputs["mav_type"]),
+        imu_rx, sensor_rx)
 
 
 def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
@@ -191,6 +215,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     tick_fn = fw.tick
     record = rec.row
     stop = cfg.stop or (lambda: False)
+    srec = rig.srec
     while tick < n_ticks and not stop():
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
@@ -221,6 +246,8 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
             tick_fn(t_us)
             if t_us % LOG_PERIOD_US == 0:
                 record(t_us, tb, k)
+        if srec is not None:
+            srec.after_block(tb)       # the block's receives are in: drain them into the stream's columns
         tick += len(tb_t)
         if cfg.progress is not None and (tick % progress_every) < BLOCK:
             cfg.progress(tick / n_ticks)
@@ -234,22 +261,71 @@ def run(cfg: RunConfig) -> RunResult:
     duration_s = float(cfg.duration_s if cfg.duration_s is not None else sc["duration_s"])
     n_ticks = int(round(duration_s * 1e6 / TICK_US))
     home = (sc["home"]["lat_deg"], sc["home"]["lon_deg"], sc["home"]["alt_m"])
-    rig = _build(cfg, home, n_ticks)
-    rec = Recorder(n_ticks, TICK_US, rig.fw, rig.lk, home, rig.sensors, consistency=cfg.consistency,
+    if cfg.sensors is not None:
+        rig = _build_replay(cfg, n_ticks)
+        ext_truth, error_truth = None, rig.stream.error_truth()
+    else:
+        rig = _build(cfg, home, n_ticks)
+        ext_truth, error_truth = ExternalTruth.for_links(rig.lk, home, n_ticks * TICK_US // LOG_PERIOD_US), \
+            ErrorTruthLog(rig.sensors)
+    rec = Recorder(n_ticks, TICK_US, rig.fw, ext_truth, error_truth, consistency=cfg.consistency,
                    smooth=cfg.smooth)
     if hasattr(rig.plant, "wait_started"):
         rig.plant.wait_started()          # the worker's model load and trim belong to start-up
     startup_s = time.perf_counter() - t_start
-    loop = _loop(cfg, rig, rec, n_ticks)
+    loop = _loop(cfg, rig, rec, n_ticks) if rig.stream is None else _replay_loop(cfg, rig, rec, n_ticks)
     if loop["ticks"] < n_ticks:        # stopped early: the result covers what was simulated
         duration_s = loop["ticks"] * TICK_US / 1e6
-    return _result(cfg, rig, rec, loop, duration_s, startup_s)
+    res = _result(cfg, rig, rec, loop, duration_s, startup_s)
+    if rig.srec is not None:
+        rig.srec.write(Path(cfg.record_sensors), {
+            "scenario": sc, "seed": cfg.seed, "links_mapping": rig.lk.mapping, "duration_s": duration_s,
+            "tick_us": TICK_US, "recorded_filter": cfg.filter, "firmware": rig.inputs, "links": res.links})
+    return res
+
+
+def _build_replay(cfg: RunConfig, n_ticks: int) -> _Rig:
+    """The rig of a replay: the firmware on the stream's replay ports; no plant, no sensors, no links."""
+    stream = cfg.sensors
+    if n_ticks != stream.n_ticks:
+        raise ScenarioError(f"--duration {n_ticks * TICK_US / 1e6:g} s: the sensor stream lasts "
+                            f"{stream.duration_s:g} s")
+    if cfg.gnss_latency_ms is not None:
+        raise ScenarioError("gnss_latency_ms changes the GNSS receiver: a recorded stream cannot take it")
+    imu_rx, sensor_rx = stream.ports()
+    fw = _firmware(cfg, stream.firmware, imu_rx, sensor_rx)
+    return _Rig(None, "replay", [], None, None, fw, stream.firmware, None, stream)
+
+
+def _replay_loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
+    """Firmware ticks on the recorded stream (and the 10 ms rows from its truth), block by block like ``_loop``."""
+    stream, fw = rig.stream, rig.fw
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    fw.start(TICK_US)
+    pace = fw.pace if cfg.realtime else None
+    tick_fn, record = fw.tick, rec.row
+    stop = cfg.stop or (lambda: False)
+    tick = 0
+    progress_every = max(1, n_ticks // 20)
+    while tick < n_ticks and not stop():
+        tb = stream.truth_block(tick, min(BLOCK, n_ticks - tick))
+        for k, t_us in enumerate(tb.t_us.tolist()):
+            if pace is not None:
+                pace(t_us)
+            tick_fn(t_us)
+            if t_us % LOG_PERIOD_US == 0:
+                record(t_us, tb, k)
+        tick += tb.t_us.size
+        if cfg.progress is not None and (tick % progress_every) < BLOCK:
+            cfg.progress(tick / n_ticks)
+    return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": {},
+            "ticks": tick}
 
 
 def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: float, startup_s: float) -> RunResult:
     """Close the plant, the firmware and the links, and assemble the run's result."""
     plant, fw, lk = rig.plant, rig.fw, rig.lk
-    if hasattr(plant, "close"):
+    if plant is not None and hasattr(plant, "close"):
         plant.close()
     worker_step_s = getattr(plant, "step_ns", 0) * 1e-9
     loop_cpu_s = loop["cpu_s"] + worker_step_s     # the worker's core counts too: CPU cost, not waiting
@@ -264,8 +340,11 @@ def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: fl
     layers_s["logging_and_loop"] = max(0.0, loop["wall_s"] - sum(layers_s.values()))
     rows = rec.finish()
     fwr = fw.report()
-    links = lk.report()
-    lk.close()                          # zenoh sensor sessions, the simulator's TCP connection (idempotent)
+    if lk is not None:
+        links = lk.report()
+        lk.close()                      # zenoh sensor sessions, the simulator's TCP connection (idempotent)
+    else:                               # a replay: the recording run's link report (how the stream was delivered)
+        links = dict(rig.stream.links)
     if fwr["zenoh"] is not None:
         links["zenoh"] = fwr["zenoh"]
     raw = fwr["raw"]

@@ -19,8 +19,9 @@ def add_run_parser(sub, filters: dict) -> None:
     """The ``run`` subcommand and its flags, on the subparsers ``sub``; ``filters``: name → description."""
     r = sub.add_parser("run", help="run one SITL scenario and write report.json, CSVs and a tlog",
                        description="Run one SITL scenario in lockstep (or --realtime) and print a summary.")
-    r.add_argument("--scenario", default="cruise", metavar="NAME|FILE",
-                   help="built-in scenario name (see `kfsitl scenarios`) or a .toml file (default: cruise)")
+    r.add_argument("--scenario", default=None, metavar="NAME|FILE",
+                   help="built-in scenario name (see `kfsitl scenarios`) or a .toml file (default: cruise; with "
+                        "--sensors: the stream's)")
     r.add_argument("--filter", default="eskf", choices=sorted(filters),
                    help="estimator: " + "; ".join(f"{k} = {v}" for k, v in filters.items()) + " (default: eskf)")
     r.add_argument("--duration", type=positive_float, default=None, metavar="S",
@@ -65,6 +66,12 @@ def add_run_parser(sub, filters: dict) -> None:
                    help="where the plant (JSBSim) steps: its own process on the second core, a block ahead of the "
                         "firmware (same truth, bit for bit), or inline; auto = process with 2 or more CPUs "
                         "(default: auto)")
+    r.add_argument("--record-sensors", action="store_true",
+                   help="also write OUT/sensors.npz: every message that reached the firmware's link ports, with "
+                        "its arrival time, plus the truth, for --sensors")
+    r.add_argument("--sensors", default=None, metavar="FILE",
+                   help="replay a sensor stream written by --record-sensors instead of the plant and links (no "
+                        "JSBSim); --scenario, --seed, --duration and --links may only repeat the stream's")
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
 
@@ -139,18 +146,26 @@ def cmd_run(args) -> int:
     wall_start = time.perf_counter()
     from hil.scenario import ScenarioError, load_scenario, resolve_seed
     from links.mavlink_out import MavlinkUrlError
+    from tools.sensors_cli import STREAM_FILE, check_not_cleaned, load_replay
 
     # everything that can fail on the user's input is checked before the out dir is touched
-    try:
-        sc = load_scenario(args.scenario)
-    except ScenarioError as e:
-        raise UsageError(str(e)) from None
-    seed, seed_source = resolve_seed(sc, args.seed)
+    stream = None
+    if args.sensors is not None:
+        sc, seed, stream = load_replay(args)
+        seed_source = "--sensors"
+    else:
+        try:
+            sc = load_scenario(args.scenario or "cruise")
+        except ScenarioError as e:
+            raise UsageError(str(e)) from None
+        seed, seed_source = resolve_seed(sc, args.seed)
     url = _mavlink_url(args.mavlink_out)
     zenoh = _zenoh_settings(args)
     gcs = _gcs_settings(args)
     _check_smooth(args, sc)
-    out = prepare_out(Path(args.out) if args.out else Path("runs") / f"{sc['name']}-{args.filter}-{seed}")
+    out_path = Path(args.out) if args.out else Path("runs") / f"{sc['name']}-{args.filter}-{seed}"
+    check_not_cleaned(args.sensors, out_path)
+    out = prepare_out(out_path)
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
@@ -162,15 +177,19 @@ def cmd_run(args) -> int:
 
     ctrl_c = StopOnCtrlC()
     cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
-                    duration_s=args.duration, out_dir=out, realtime=args.realtime, mavlink_out=url,
+                    duration_s=args.duration if stream is None else stream.duration_s, out_dir=out,
+                    realtime=args.realtime, mavlink_out=url,
                     quiet=args.quiet, progress=None if args.quiet or not sys.stderr.isatty() else progress,
                     budgets=load_budgets(), links=args.links, smooth=args.smooth, plant=args.plant,
-                    px4_sim=args.px4_sim, stop=ctrl_c.requested,
+                    px4_sim=args.px4_sim, stop=ctrl_c.requested, sensors=stream,
+                    record_sensors=out / STREAM_FILE if args.record_sensors else None,
                     **zenoh, **gcs)
     if not args.quiet:
-        mapping = args.links or (sc.get("links") or {}).get("mapping", "default")
+        mapping = stream.links_mapping if stream is not None else \
+            args.links or (sc.get("links") or {}).get("mapping", "default")
+        source = f", sensors {args.sensors} (recorded under {stream.recorded_filter})" if stream is not None else ""
         print(f"kfsitl run: scenario {sc['name']}, filter {args.filter} ({args.dtype}), seed {seed} ({seed_source}), "
-              f"links {mapping}, sensor profile {sc['sensor_profile']}, out {out}", flush=True)
+              f"links {mapping}, sensor profile {sc['sensor_profile']}{source}, out {out}", flush=True)
     from links.hil_mapping import LinkSetupError
     from links.zenoh_link import ZenohError
     from tools.compile_notice import warm_kernels
