@@ -199,26 +199,32 @@ class TruthBlock:
     p_ned_m: np.ndarray
 
 
+def _maker(name: str, cols: dict):
+    rec, fields = KINDS[name]
+    # scalars back as Python numbers (as the links deliver them), vectors as float64 rows
+    per = [cols[f].tolist() if not shape else cols[f] for f, _, shape in fields]
+    return lambda r: rec(*[c[r] for c in per])
+
+
+def record_makers(tables: dict) -> list:
+    """Per kind index (``KIND_NAMES``): ``row -> links.messages record`` over that kind's columns."""
+    return [_maker(name, tables[name]) for name in KIND_NAMES]
+
+
 class ReplayPort:
     """Returns, at each tick, the messages the recorded port returned at that tick (``last_arrival_us`` too)."""
 
     def __init__(self, tick_us: np.ndarray, arrival_us: np.ndarray, kind: np.ndarray, row: np.ndarray,
-                 tables: dict):
+                 makers: list):
+        """One port's columns (``port/P/*``); ``makers``: ``record_makers`` of the kinds' tables (shared)."""
         self._tick = tick_us.tolist()
         self._arr = arrival_us.tolist()
-        self._make = [self._maker(KIND_NAMES[k], tables[KIND_NAMES[k]]) for k in range(len(KIND_NAMES))]
+        self._make = makers
         self._kind = kind.tolist()
         self._row = row.tolist()
         self._i = 0
         self._n = len(self._tick)
         self.last_arrival_us: list[int] = _EMPTY
-
-    @staticmethod
-    def _maker(name: str, cols: dict):
-        rec, fields = KINDS[name]
-        # scalars back as Python numbers (as the links deliver them), vectors as float64 rows
-        per = [cols[f].tolist() if not shape else cols[f] for f, _, shape in fields]
-        return lambda r: rec(*[c[r] for c in per])
 
     def receive(self, t_now_us: int) -> list:
         i, tick = self._i, self._tick
@@ -258,7 +264,7 @@ class SensorStream:
     def ports(self) -> tuple[ReplayPort, ReplayPort]:
         """Fresh (imu_rx, sensor_rx) replay ports."""
         a = self.arrays
-        tables = {k: {f: a[f"msg/{k}/{f}"] for f, _, _ in KINDS[k][1]} for k in KIND_NAMES}
+        tables = record_makers({k: {f: a[f"msg/{k}/{f}"] for f, _, _ in KINDS[k][1]} for k in KIND_NAMES})
         return tuple(ReplayPort(a[f"port/{p}/tick_us"], a[f"port/{p}/arrival_us"], a[f"port/{p}/kind"],
                                 a[f"port/{p}/row"], tables) for p in PORTS)
 
