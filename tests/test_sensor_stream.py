@@ -114,7 +114,7 @@ def test_stream_is_self_describing(recorded):
         assert z["msg/imu/t_us"].size >= 19_900 and z["msg/gnss/t_us"].size > 0
 
 
-@pytest.mark.parametrize("name", ["inekf", "ukfm"])
+@pytest.mark.parametrize("name", ["inekf", "mekf", "ukfm"])
 def test_replay_into_another_filter_equals_its_direct_run(recorded, name):
     direct, replay = _pair(recorded, name, "--filter", name)
     for f in FILES:
