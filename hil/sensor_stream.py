@@ -113,7 +113,10 @@ class _Columns:
         rows, n = self.kind_rows, self.kind_n
         for t, msgs, arr in calls:
             for m, a in zip(msgs, arr, strict=True):
-                k = _KIND_OF[type(m)]
+                k = _KIND_OF.get(type(m))
+                if k is None:
+                    raise TypeError(f"--record-sensors: port {port!r} delivered a {type(m).__name__}, which a sensor "
+                                    f"stream cannot hold (kinds: {', '.join(KIND_NAMES)})")
                 name = KIND_NAMES[k]
                 tick.append(t)
                 arrival.append(a)

@@ -156,7 +156,7 @@ def test_help_describes_every_option():
     r = kfsitl("run", "--help", timeout=60)
     assert r.returncode == 0
     for opt in ("--scenario", "--filter", "--duration", "--seed", "--out", "--dtype", "--realtime",
-                "--mavlink-out", "--quiet"):
+                "--mavlink-out", "--quiet", "--record-sensors", "--sensors"):
         assert opt in r.stdout
 
 
