@@ -37,6 +37,7 @@ from .external_truth import ExternalTruth
 from .plant_worker import open_plant, resolve_mode
 from .recorder import LOG_PERIOD_US, Recorder
 from .scenario import ScenarioError
+from .sensor_stream import VERSION as SENSOR_STREAM_VERSION
 from .sensor_stream import SensorStream, StreamRecorder
 from .sensors import SensorSuite, load_profile, rng_stream
 
@@ -104,6 +105,7 @@ class RunResult:
     raw: dict = field(default_factory=dict)           # task_ns {task: int64 ns}, latency_us {stage: int64 µs}
     truth_source: str = "plant"                       # "simulator": truth rows from an external simulator
     nees_note: str | None = None                      # why there is no NEES (simulator truth)
+    source: dict = field(default_factory=lambda: {"kind": "plant"})   # or the replayed sensor stream's description
 
 
 def world_field_ned_gauss(lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
@@ -359,4 +361,13 @@ def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: fl
                           "state_log": rows["state_log"], "error_truth": rows["error_truth"],
                           "input_log": rows["input_log"], "filter_cfg": raw["filter_cfg"],
                           "filter_prm": raw["filter_prm"]},
-                     truth_source=rows["truth_source"], nees_note=rows["nees_note"])
+                     truth_source=rows["truth_source"], nees_note=rows["nees_note"], source=_source(rig))
+
+
+def _source(rig: _Rig) -> dict:
+    """Where the firmware's sensor messages came from (report.json ``source``)."""
+    if rig.stream is None:
+        return {"kind": "plant", "record_sensors": rig.srec is not None}
+    st = rig.stream
+    return {"kind": "sensor_stream", "file": str(st.path), "format_version": SENSOR_STREAM_VERSION,
+            "recorded_filter": st.recorded_filter, "links_mapping": st.links_mapping}

@@ -120,6 +120,9 @@ def test_replay_into_another_filter_equals_its_direct_run(recorded, name):
     for f in FILES:
         assert (direct / f).read_bytes() == (replay / f).read_bytes(), f
     assert _scores(direct) == _scores(replay)
+    src = json.loads((replay / "report.json").read_text())["source"]
+    assert src["kind"] == "sensor_stream" and src["recorded_filter"] == "eskf"
+    assert json.loads((direct / "report.json").read_text())["source"]["kind"] == "plant"
     if name == "ukfm":                     # a filter with NEES, recorded under another one
         assert _scores(replay)["nees"]["9dof"]["epochs"] > 100
 

@@ -174,6 +174,7 @@ def build_report(res, seed_source: str = "default", interrupted: bool = False) -
     rep["latency_ms"] = res.latency_ms
     rep["layers_s"] = res.layers_s
     rep["plant"] = res.plant
+    rep["source"] = getattr(res, "source", {"kind": "plant"})
     rep["counters"] = res.counters
     rep["fusion"] = res.fusion
     rep["links"] = res.links
