@@ -31,6 +31,7 @@ The caller's output predictor follows (the horizon state changed, so it is re-pr
 Every function is allocation-free and dtype-generic (float32 / float64 from the array dtype).
 """
 
+import numpy as np
 from numba import njit
 
 from .iekf_kernels import inject
@@ -62,7 +63,7 @@ MAG_MODES = ("3d", "heading", "off")
 FUSE_SKIPPED_MAG_OFF = -2      # fusion code of a sample not fused because the magnetometer is off
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def aid_start(iv, t_us):
     """Start every aid source's timer at the filter's start time and fuse the field in 3-D."""
     iv[IV_T_POS_AID] = t_us
@@ -71,13 +72,13 @@ def aid_start(iv, t_us):
     iv[IV_MAG_MODE] = MAG_3D
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _timed_out(iv, slot_t, slot_timeout, t_us):
     to = iv[slot_timeout]
     return to > 0 and t_us - iv[slot_t] > to
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def reset_to_gnss(x, P, prm, lay, kind, z, r, y, Hc, hcols, R):
     """Reset the horizontal position (``kind`` gnss_pos) or the velocity (gnss_vel) of the horizon
     state ``x, P`` to the fix z (NED, m or m/s) with variances r (module docstring). y (≥3), Hc
@@ -112,7 +113,7 @@ def reset_to_gnss(x, P, prm, lay, kind, z, r, y, Hc, hcols, R):
             P[ex + i, ex + k] = v
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def gnss_control(x, P, prm, lay, iv, kind, t_us, z, r, code, y, Hc, hcols, R):
     """After a GNSS position / velocity fusion attempt with result ``code``: continue or reset.
     Returns 1 if the state was reset, else 0."""
@@ -129,7 +130,7 @@ def gnss_control(x, P, prm, lay, iv, kind, t_us, z, r, code, y, Hc, hcols, R):
     return 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mag_control(iv, kind, t_us, code):
     """After a 3-D (``kind`` mag) or heading fusion attempt: continue, or fall back one mode."""
     if code == FUSE_OK:
@@ -147,7 +148,7 @@ def mag_control(iv, kind, t_us, code):
         iv[IV_N_MAG_OFF] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mag3d_passes(x, P, prm, lay, z, r, gate, HP, G, S, Hc, hcols, R, u, y):
     """True if the 3-D field sample z (variances r) passes the χ² gate at the state (x, P); nothing
     is updated. Work arrays as ``update.kalman_update``'s."""
@@ -159,7 +160,7 @@ def mag3d_passes(x, P, prm, lay, z, r, gate, HP, G, S, Hc, hcols, R, u, y):
     return ratio <= P.dtype.type(1.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mag_fallback_fuse(x, P, prm, lay, st, iv, hcols, t_us, z, r, gate, var_min, var_max,
                       HP, Kt, Bt, S, G, Hc, R, u, y, dx):
     """One magnetometer sample (3-D field z, gauss; variances r, gauss², overwritten) while the
@@ -175,8 +176,10 @@ def mag_fallback_fuse(x, P, prm, lay, st, iv, hcols, t_us, z, r, gate, var_min, 
     m, nh = mag_heading_model(x, lay, prm, z, y, Hc, hcols, R)
     bh2 = prm[PRM_MAG_N] * prm[PRM_MAG_N] + prm[PRM_MAG_N + 1] * prm[PRM_MAG_N + 1]
     r[0] = r[0] / bh2          # σ_ψ² = σ_field² / B_h² (rad²)
-    code = kalman_update(P, y, Hc, hcols, nh, r, m, gate, var_min, var_max, dx, S, G, HP, Kt, Bt, u, st,
-                         MEAS_HEADING, t_us)
+    # np.int64(): plain integers, not the model's literal constants, so this call shares the one
+    # compiled kalman_update of fuse_one (a literal argument would compile a second copy)
+    code = kalman_update(P, y, Hc, hcols, np.int64(nh), r, np.int64(m), gate, var_min, var_max, dx, S, G, HP, Kt,
+                         Bt, u, st, np.int64(MEAS_HEADING), t_us)
     if code == FUSE_OK:
         inject(x, dx, P, lay)
         rec = st[MEAS_HEADING]
@@ -186,6 +189,6 @@ def mag_fallback_fuse(x, P, prm, lay, st, iv, hcols, t_us, z, r, gate, var_min, 
     return code
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def is_gnss(kind):
     return kind == MEAS_GNSS_POS or kind == MEAS_GNSS_VEL

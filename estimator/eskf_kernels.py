@@ -103,7 +103,7 @@ def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
     return WORK_ROWS + it_rows(n), max(n, nx, MAX_HCOLS)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _work_views(wk):
     """Row-block views of the 2-D work buffer (row slices of a C array: free, no reshape)."""
     HP = wk[0:6]
@@ -183,7 +183,7 @@ def nominal_step(x, lay, prm, g0, g1, g2, a0, a1, a2, dt):
             c[k] = x.dtype.type(0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def gap_cov(P, x, lay, prm, w0, w1, w2, f0, f1, f2, dt, Pw):
     """Covariance over an IMU gap bridged with the held last sample (corrected ω, f).
 
@@ -373,7 +373,7 @@ def fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_m
 # --------------------------------------------------------------------------------------------
 # the per-IMU-sample step: buffer, horizon, fusion, output predictor
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def horizon_mean_terms(x, P, lay, prm, f0, f1, f2, dt):
     """Mean terms of the prediction over one covariance interval that the per-sample nominal
     integration leaves out, applied to the horizon state with P from the interval's start:

@@ -22,7 +22,7 @@ from numba import njit
 from .status import FUSE_OK, FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, FUSE_REJECT_NOT_PD, FUSE_REJECT_NUMERIC
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # small: inlined into each caller (see kalman_update)
 def cholesky_inplace(S, m):
     """Lower Cholesky factor of S[:m,:m] written into its lower triangle. False if not PD."""
     zero = S.dtype.type(0.0)
@@ -42,7 +42,7 @@ def cholesky_inplace(S, m):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # small: inlined into each caller (see kalman_update)
 def cholesky_solve(L, m, b):
     """Solve (L Lᵀ) u = b in place (b has length ≥ m), L from ``cholesky_inplace``."""
     for i in range(m):
@@ -57,7 +57,7 @@ def cholesky_solve(L, m, b):
         b[i] = s / L[i, i]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # small: inlined into each caller (see kalman_update)
 def innovation_nis(L, m, y, u):
     """NIS yᵀ S⁻¹ y with S = L Lᵀ (``L`` from ``cholesky_inplace``, m × m); u (≥m) gets S⁻¹ y."""
     for i in range(m):
@@ -69,7 +69,7 @@ def innovation_nis(L, m, y, u):
     return nis
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")   # small: inlined into each caller (see kalman_update)
 def innovation_cov(P, Hc, hcols, nh, r, m, s, HP, G, S):
     """HP = H P (m×n), G = s·H P Hᵀ and S = G + R (m×m) for the compact H (``Hc`` m×nh at columns
     ``hcols``) and diagonal R = diag(r); s scales P (s = 1: the plain update; s·a is then a exactly).
