@@ -160,7 +160,7 @@ def mag3d_passes(x, P, prm, lay, z, r, gate, HP, G, S, Hc, hcols, R, u, y):
     return ratio <= P.dtype.type(1.0)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def mag_fallback_fuse(x, P, prm, lay, st, iv, hcols, t_us, z, r, gate, var_min, var_max,
                       HP, Kt, Bt, S, G, Hc, R, u, y, dx):
     """One magnetometer sample (3-D field z, gauss; variances r, gauss², overwritten) while the
