@@ -62,6 +62,10 @@ MAG_3D, MAG_HDG, MAG_OFF = 0, 1, 2
 MAG_MODES = ("3d", "heading", "off")
 FUSE_SKIPPED_MAG_OFF = -2      # fusion code of a sample not fused because the magnetometer is off
 
+# Compile time: the functions below are inlined into their one compiled caller (eskf_kernels
+# _fuse_controlled), except mag_fallback_fuse, which is compiled once on its own (see the note
+# above eskf_kernels.work_shape).
+
 
 @njit(cache=True, inline="always")
 def aid_start(iv, t_us):

@@ -93,8 +93,13 @@ WORK_ROWS = 41       # rows of the plain update; the iterated update's rows foll
 # the callees' modules in and runs the whole LLVM pipeline once per compiled function), so each
 # level of wrappers costs a full pass over everything below it. The functions with a single
 # compiled caller (eskf_step in eskf_imu, _fuse_due, _unpack_nonrt, eskf_push_meas, eskf_start,
-# iekf_kernels.fuse_plain and _model) are inlined at the numba IR level instead. fuse_one stays
-# a compiled function: the pruning of ``iterated`` happens there, on its own argument.
+# iekf_kernels.fuse_plain and _model, _work_views, gap_cov, horizon_mean_terms, the small helpers
+# of update.py and of aid_control.py) are inlined at the numba IR level instead. fuse_one stays
+# a compiled function: the pruning of ``iterated`` happens there, on its own argument. Inlining is
+# not free either: numba copies the callee's IR (and redoes its own inlining) at every inlined
+# call site, so a large callee with several sites (_fuse_controlled under the two _fuse_due sites
+# of eskf_step, mag_fallback_fuse) stays compiled. A literal argument (a constant such as a
+# MEAS_* kind) to a compiled callee compiles a copy per literal value: pass np.int64(...).
 
 
 def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
