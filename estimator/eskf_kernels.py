@@ -93,8 +93,13 @@ WORK_ROWS = 41       # rows of the plain update; the iterated update's rows foll
 # the callees' modules in and runs the whole LLVM pipeline once per compiled function), so each
 # level of wrappers costs a full pass over everything below it. The functions with a single
 # compiled caller (eskf_step in eskf_imu, _fuse_due, _unpack_nonrt, eskf_push_meas, eskf_start,
-# iekf_kernels.fuse_plain and _model) are inlined at the numba IR level instead. fuse_one stays
-# a compiled function: the pruning of ``iterated`` happens there, on its own argument.
+# iekf_kernels.fuse_plain and _model, _work_views, gap_cov, horizon_mean_terms, the small helpers
+# of update.py and of aid_control.py) are inlined at the numba IR level instead. fuse_one stays
+# a compiled function: the pruning of ``iterated`` happens there, on its own argument. Inlining is
+# not free either: numba copies the callee's IR (and redoes its own inlining) at every inlined
+# call site, so a large callee with several sites (_fuse_controlled under the two _fuse_due sites
+# of eskf_step, mag_fallback_fuse) stays compiled. A literal argument (a constant such as a
+# MEAS_* kind) to a compiled callee compiles a copy per literal value: pass np.int64(...).
 
 
 def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
@@ -103,7 +108,7 @@ def work_shape(n: int, nx: int = 0) -> tuple[int, int]:
     return WORK_ROWS + it_rows(n), max(n, nx, MAX_HCOLS)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _work_views(wk):
     """Row-block views of the 2-D work buffer (row slices of a C array: free, no reshape)."""
     HP = wk[0:6]
@@ -183,7 +188,7 @@ def nominal_step(x, lay, prm, g0, g1, g2, a0, a1, a2, dt):
             c[k] = x.dtype.type(0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def gap_cov(P, x, lay, prm, w0, w1, w2, f0, f1, f2, dt, Pw):
     """Covariance over an IMU gap bridged with the held last sample (corrected ω, f).
 
@@ -373,7 +378,7 @@ def fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_m
 # --------------------------------------------------------------------------------------------
 # the per-IMU-sample step: buffer, horizon, fusion, output predictor
 # --------------------------------------------------------------------------------------------
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def horizon_mean_terms(x, P, lay, prm, f0, f1, f2, dt):
     """Mean terms of the prediction over one covariance interval that the per-sample nominal
     integration leaves out, applied to the horizon state with P from the interval's start:
