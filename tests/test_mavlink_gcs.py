@@ -683,24 +683,25 @@ def test_extended_sys_state_and_battery_status_streams(lockstep_run, isolated_ma
         assert m.battery_remaining == 100 and m.current_battery == 800 and m.voltages[4] == 65535
 
 
-@pytest.mark.timeout(120)
-def test_static_vehicle_reads_on_ground(tmp_path, isolated_mavutil):
-    out = tmp_path / "static"
-    r = kfsitl("run", "--scenario", "static", "--duration", "4", "--out", str(out), "--mavlink-out", "none",
+def _short_run_messages(tmp_path: Path, scenario: str, duration_s: str) -> dict[str, list]:
+    """A quiet lockstep run of ``scenario``; its tlog's messages by type."""
+    out = tmp_path / scenario
+    r = kfsitl("run", "--scenario", scenario, "--duration", duration_s, "--out", str(out), "--mavlink-out", "none",
                "--zenoh", "none", "--quiet")
     assert r.returncode == 0, r.stderr
-    by = _by_type(read_tlog(out / "telemetry.tlog"))
+    return _by_type(read_tlog(out / "telemetry.tlog"))
+
+
+@pytest.mark.timeout(120)
+def test_static_vehicle_reads_on_ground(tmp_path, isolated_mavutil):
+    by = _short_run_messages(tmp_path, "static", "4")
     assert by["EXTENDED_SYS_STATE"][-1].landed_state == mavlink2.MAV_LANDED_STATE_ON_GROUND
 
 
 @pytest.mark.timeout(180)
 def test_multirotor_announces_itself_as_a_quadrotor(tmp_path, isolated_mavutil):
     """The F450 is a quadrotor on the wire (HEARTBEAT type, so ground stations pick multirotor modes)."""
-    out = tmp_path / "hover"
-    r = kfsitl("run", "--scenario", "hover_box", "--duration", "3", "--out", str(out), "--mavlink-out", "none",
-               "--zenoh", "none", "--quiet")
-    assert r.returncode == 0, r.stderr
-    hbs = _by_type(read_tlog(out / "telemetry.tlog"))["HEARTBEAT"]
+    hbs = _short_run_messages(tmp_path, "hover_box", "3")["HEARTBEAT"]
     assert hbs and {m.type for m in hbs} == {mavlink2.MAV_TYPE_QUADROTOR}
     assert mavutil.mode_string_v10(hbs[-1]) == "STABILIZE"
 
