@@ -24,7 +24,7 @@ def _run(filter_name: str, scenario: dict, duration_s: float):
 
 @pytest.mark.timeout(1800)
 @pytest.mark.parametrize("filter_name", FILTERS)
-def test_default_scenario_every_filter_finite_and_within_10_m(filter_name, capsys):
+def test_default_scenario_every_filter_finite_and_within_10_m(filter_name, capsys, tmp_path):
     from tools.run_cli import print_summary
 
     res, rep = _run(filter_name, load_scenario("cruise"), 60.0)
@@ -39,7 +39,7 @@ def test_default_scenario_every_filter_finite_and_within_10_m(filter_name, capsy
         # it stays honest about its model: the hard iron it cannot estimate makes it overconfident,
         # and the console says so in a warning line
         assert rep["nees"]["core15"]["mean"] > 10 * 15
-        print_summary(rep, "out")
+        print_summary(rep, tmp_path)
         lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("  warning: ")]
         assert any("NEES" in ln for ln in lines), lines
     if filter_name in ("eskf", "iekf", "inekf"):
