@@ -22,6 +22,7 @@ instead (hil/external_truth.py; ``truth_source``), and the plant's NEES logs are
 from __future__ import annotations
 
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -159,7 +160,19 @@ def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
         plant_mode = resolve_mode(cfg.plant)
     except ValueError as e:
         raise ScenarioError(str(e)) from None
-    plant = open_plant(sc, TICK_US, cfg.seed, blocks, plant_mode)
+    # what is opened here (the plant worker, zenoh sessions, a TCP connection) is closed again if a later
+    # step fails: an open zenoh session would keep the process alive after the error
+    with ExitStack() as undo:
+        plant = open_plant(sc, TICK_US, cfg.seed, blocks, plant_mode)
+        if hasattr(plant, "close"):
+            undo.callback(plant.close)
+        rig = _build_after_plant(cfg, sc, home, plant, plant_mode, blocks, undo)
+        undo.pop_all()                  # built: the run owns them now and closes them in _result
+    return rig
+
+
+def _build_after_plant(cfg: RunConfig, sc: dict, home: tuple, plant, plant_mode: str, blocks: list,
+                       undo: ExitStack) -> _Rig:
     profile = load_profile(sc["sensor_profile"])
     if cfg.gnss_latency_ms is not None:
         profile = {**profile, "gnss": {**profile["gnss"], "latency_ms": float(cfg.gnss_latency_ms)}}
@@ -172,6 +185,7 @@ def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
     # ---- links: the mapping says which transport carries which sensor (links/hil_mapping.py):
     # default = IMU on a direct (SPI-like) wire, mag, baro and GNSS on one DroneCAN bus; hil = all over MAVLink
     lk = _build_links(cfg, sc, profile)
+    undo.callback(lk.close)
 
     # ---- firmware: knows the links' receive ports, never the plant ----
     inputs = {"home": list(home), "mag_ned_gauss": [float(x) for x in m_ned],
