@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 # the default filter's numba kernels, compiled once into this checkout's cache (again after kernel edits)
 WARM   := $(VENV)/.kernels-warm
-KERNEL_SRC := $(wildcard estimator/*.py estimator/models/*.py)
+KERNEL_SRC := $(wildcard estimator/*.py estimator/*/*.py)
 ARGS   ?=
 
 .PHONY: run test lint bench clean clean-cache setup

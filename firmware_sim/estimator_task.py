@@ -24,12 +24,12 @@ import dataclasses
 
 import numpy as np
 
-from estimator.eskf import Eskf, EskfConfig
-from estimator.inekf import Inekf
-from estimator.mekf import Mekf, MekfConfig
-from estimator.params import IV
-from estimator.snapshot import SNAP, empty_snapshot, euler_sigma_rad, nav_snapshot
-from estimator.ukfm_filter import UkfmFilter
+from estimator.core.params import IV
+from estimator.core.snapshot import SNAP, empty_snapshot, euler_sigma_rad, nav_snapshot
+from estimator.eskf.filter import Eskf, EskfConfig
+from estimator.inekf.filter import Inekf
+from estimator.mekf.filter import Mekf, MekfConfig
+from estimator.ukfm.filter import UkfmFilter
 
 from .data_validator import sensor_validators
 
@@ -95,7 +95,7 @@ class EstimatorTask:
         self.numeric = {"checks": 0, "nonfinite_checks": 0, "min_eig_P": float("inf"), "max_q_norm_err": 0.0}
         self._filter_imu = self.filter.imu
         self._aligned = False
-        # the published-state snapshot (estimator/snapshot.py), recomputed once per change of input
+        # the published-state snapshot (estimator/core/snapshot.py), recomputed once per change of input
         self._ver = 0
         self._snap_ver = -1
         self._snap_arr = empty_snapshot()
@@ -236,7 +236,7 @@ class EstimatorTask:
 
     # ---------------------------------------------------------------- published state
     def snapshot(self) -> list[float]:
-        """The published state as Python floats, laid out by ``estimator.snapshot.SNAP``.
+        """The published state as Python floats, laid out by ``estimator.core.snapshot.SNAP``.
 
         q, v, p (NaN where not estimated), σ of roll/pitch/yaw and of p, and the bias-corrected body
         rate. Computed once per change of the task's inputs (one compiled call for the ESKF), so

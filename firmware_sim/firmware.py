@@ -33,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
-from estimator.eskf import EskfConfig
-from estimator.snapshot import SNAP, SNAP_LEN
-from estimator.status import MEAS_KINDS
+from estimator.core.snapshot import SNAP, SNAP_LEN
+from estimator.core.status import MEAS_KINDS
+from estimator.eskf.filter import EskfConfig
 from links.mavlink_in import MavlinkIn
 from links.mavlink_out import MAV_TYPE_FIXED_WING, MavlinkOut
 from links.zenoh_link import STATE_RATE_HZ, StateOut

@@ -37,7 +37,7 @@ SENSOR_STALE = {"mag": 1 << 24, "baro": 1 << 25, "gnss": 1 << 26}
 SENSOR_TIMEOUT = {"mag": 1 << 27, "baro": 1 << 28, "gnss": 1 << 29}
 SENSOR_FLAGS = {**{f"{k}_stale": b for k, b in SENSOR_STALE.items()},
                 **{f"{k}_timeout": b for k, b in SENSOR_TIMEOUT.items()}}
-# aiding-control bits (estimator/aid_control.py, EKF2's control_status mag_hdg / mag_fault)
+# aiding-control bits (estimator/eskf/aid_control.py, EKF2's control_status mag_hdg / mag_fault)
 AID_MAG_HEADING_ONLY = 1 << 19        # the magnetometer is fused as a heading only
 AID_MAG_FAULT = 1 << 20               # the magnetometer is not fused
 AID_FLAGS = {"mag_heading_only": AID_MAG_HEADING_ONLY, "mag_fault": AID_MAG_FAULT}
@@ -118,7 +118,7 @@ class Health:
         return bits
 
     def _aid_events(self, t_us: int, n: dict) -> int:
-        """Count the filter's new resets and fallbacks (its ``n_*`` counters of aid_control.py), log
+        """Count the filter's new resets and fallbacks (its ``n_*`` counters of eskf/aid_control.py), log
         each as an event, and return the magnetometer's mode bits (AID_FLAGS)."""
         for name, (counter, severity, text) in AID_EVENTS.items():
             new = n.get(name, 0) - self.counters[counter]

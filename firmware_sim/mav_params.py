@@ -27,7 +27,7 @@ import struct
 from dataclasses import dataclass
 from pathlib import Path
 
-from estimator.params import MEKF_PARAM_NAMES, MPRM, PARAM_NAMES, PRM
+from estimator.core.params import MEKF_PARAM_NAMES, MPRM, PARAM_NAMES, PRM
 
 MAV_PARAM_TYPE_REAL32 = 9
 NAME_MAX = 16
@@ -36,7 +36,7 @@ NAME_MAX = 16
 @dataclass(frozen=True)
 class ParamSpec:
     name: str        # MAVLink param_id, <= 16 characters
-    slot: str        # name in estimator.params
+    slot: str        # name in estimator.core.params
     min: float
     max: float
     unit: str

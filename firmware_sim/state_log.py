@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.params import IV
+from estimator.core.params import IV
 
 
 class StateLog:

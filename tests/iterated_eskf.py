@@ -1,10 +1,10 @@
 """The iterated update for ESKF states (a dense reference, test code): the ESKF's manifold and its models.
 
 Used by tests/test_iterated.py. The filter's own iterated update (``--filter iekf``) is
-estimator/iekf_kernels.py; the retraction ``eskf_plus`` and the dense models ``eskf_model`` are
-estimator/eskf_manifold.py (shared with the UKF-M).
+estimator/eskf/iterated_update.py; the retraction ``eskf_plus`` and the dense models ``eskf_model`` are
+estimator/eskf/manifold.py (shared with the UKF-M).
 
-``solve_eskf`` runs estimator/iterated.py's Gauss-Newton / LM / Armijo loop on an ESKF nominal state of
+``solve_eskf`` runs estimator/eskf/gauss_newton.py's Gauss-Newton / LM / Armijo loop on an ESKF nominal state of
 any layout (offsets from ``lay``), with the measurement models of estimator/models/ (the same
 code the ESKF fuses with, so an iterated ESKF and the plain one cannot drift apart):
 
@@ -22,11 +22,20 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from estimator.eskf_manifold import BLOCK_NDX, eskf_model, eskf_plus
-from estimator.iterated import IT_EVAL, ST_ALPHA, ST_ITER, IteratedWork, it_advance, it_finish, it_start, make_opts
-from estimator.layout import BLK_ATT
-from estimator.so3 import quat_log_s, quat_mul_s
-from estimator.status import MEAS, MEAS_DIM
+from estimator.core.layout import BLK_ATT
+from estimator.core.so3 import quat_log_s, quat_mul_s
+from estimator.core.status import MEAS, MEAS_DIM
+from estimator.eskf.gauss_newton import (
+    IT_EVAL,
+    ST_ALPHA,
+    ST_ITER,
+    IteratedWork,
+    it_advance,
+    it_finish,
+    it_start,
+    make_opts,
+)
+from estimator.eskf.manifold import BLOCK_NDX, eskf_model, eskf_plus
 from tests.iterated_models import jr_inv
 
 KINDS = ("gnss_pos", "gnss_vel", "baro", "mag")

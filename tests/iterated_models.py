@@ -1,8 +1,8 @@
-"""Toy manifolds and measurement models for the iterated update (estimator/iterated.py), each with its driver.
+"""Toy manifolds and measurement models for the iterated update (estimator/eskf/gauss_newton.py), each with its driver.
 
 Test code only (tests/test_iterated.py, and ``jr_inv`` for tests/iterated_eskf.py, the dense
-iterated ESKF). The filter's own iterated update (``--filter iekf``) is estimator/iekf_kernels.py;
-the piece it shares with these toys, ``quat_log_s``, lives in estimator/so3.py.
+iterated ESKF). The filter's own iterated update (``--filter iekf``) is estimator/eskf/iterated_update.py;
+the piece it shares with these toys, ``quat_log_s``, lives in estimator/core/so3.py.
 
 Manifolds (``plus(x, dx, alpha, lay, out)``, ``minus(x, x0, lay, d, A)``):
   * ``rn``: ℝⁿ, ⊞ = +, ⊟ = −, A = I;
@@ -20,7 +20,8 @@ Models (``model(x, z, prm, r, H)``, r = z − h(x), H = ∂h(x ⊞ δ)/∂δ):
 import numpy as np
 from numba import njit
 
-from estimator.iterated import (
+from estimator.core.so3 import quat_exp_s, quat_log_s, quat_mul_s, quat_rot_s
+from estimator.eskf.gauss_newton import (
     IT_EVAL,
     ST_ACCEPTED,
     ST_ALPHA,
@@ -36,7 +37,6 @@ from estimator.iterated import (
     it_start,
     make_opts,
 )
-from estimator.so3 import quat_exp_s, quat_log_s, quat_mul_s, quat_rot_s
 
 
 # ------------------------------------------------------------------------ manifolds

@@ -1,4 +1,4 @@
-"""Aiding control (estimator/aid_control.py): EKF2-style GNSS resets and the magnetometer fallback,
+"""Aiding control (estimator/eskf/aid_control.py): EKF2-style GNSS resets and the magnetometer fallback,
 driven through the ESKF's delayed horizon with forced sustained rejections."""
 
 from __future__ import annotations
@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator.aid_control import MAG_3D, MAG_HDG, MAG_OFF
-from estimator.eskf import Eskf
-from estimator.params import IV
-from estimator.status import MEAS
+from estimator.core.params import IV
+from estimator.core.status import MEAS
+from estimator.eskf.aid_control import MAG_3D, MAG_HDG, MAG_OFF
+from estimator.eskf.filter import Eskf
 
 G0 = 9.80665
 F_REST = np.array([0.0, 0.0, -G0])

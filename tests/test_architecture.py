@@ -131,7 +131,7 @@ def test_kernel_cache_is_keyed_by_the_estimator_sources(tmp_path):
     shutil.copytree(ROOT / "estimator", pkg, ignore=shutil.ignore_patterns("__pycache__"))
     d0 = estimator.kernel_cache_dir(pkg)
     assert d0.parent == tmp_path / ".numba_cache" and d0 == estimator.kernel_cache_dir(pkg)
-    update = pkg / "update.py"                 # a callee file, not the file of the ESKF's kernels
+    update = pkg / "core" / "update.py"                 # a callee file, not the file of the ESKF's kernels
     update.write_text(update.read_text() + "\n# edit\n")
     d1 = estimator.kernel_cache_dir(pkg)
     assert d1 != d0
@@ -142,7 +142,7 @@ def test_kernel_cache_is_keyed_by_the_estimator_sources(tmp_path):
 def test_kernels_cache_into_the_keyed_folder_unless_numba_cache_dir_is_set(tmp_path):
     import os
 
-    code = ("import estimator.eskf_kernels, numba.core.config as c, estimator as e; "
+    code = ("import estimator.eskf.kernels, numba.core.config as c, estimator as e; "
             "print(c.CACHE_DIR); print(e.kernel_cache_dir())")
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,

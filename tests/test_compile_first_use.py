@@ -40,7 +40,7 @@ for filt, quiet in json.loads(sys.argv[1]):
 print(json.dumps(out))
 """
 
-# kernels of the iterated update only (estimator/iekf_kernels.py, iterated.py): a plain ESKF
+# kernels of the iterated update only (estimator/eskf/iterated_update.py, iterated.py): a plain ESKF
 # never calls them
 ITERATED_ONLY = {"iekf_fuse", "_relinearise", "_lin_cost", "_step", "_gain", "_prior_norm2", "_meas_norm2",
                  "accept_trial", "quat_log_s", "_jr", "_minus", "_transform_att"}

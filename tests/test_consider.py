@@ -1,4 +1,4 @@
-"""Schmidt consider update (estimator/consider.py): Joseph form, ordering, Monte Carlo consistency.
+"""Schmidt consider update (estimator/smoothing/consider.py): Joseph form, ordering, Monte Carlo consistency.
 
 System (GNSS-like, 1-D): x = [p (m), v (m/s)] with a constant-velocity model, and a consider
 parameter c (m), a constant position offset of the receiver (a lever arm along the axis, say):
@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from estimator.consider import consider_update
-from estimator.consistency import chi2_bounds
+from estimator.smoothing.consider import consider_update
+from estimator.smoothing.consistency import chi2_bounds
 
 DT = 0.2
 F3 = np.array([[1.0, DT, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
@@ -135,7 +135,7 @@ def test_consider_stays_consistent_and_ignoring_is_over_confident(three):
 
 def test_float32_kernel_matches_float64():
     """The same compiled source runs in float32 (no promotion: outputs stay float32) and agrees to ~1e-6."""
-    from estimator.consider import schmidt_update
+    from estimator.smoothing.consider import schmidt_update
     rng = np.random.default_rng(5)
     A = rng.normal(size=(5, 5))
     P = A @ A.T + np.eye(5)

@@ -1,11 +1,12 @@
-"""NEES / NIS / ANEES (estimator/consistency.py) against scipy.stats and a FilterPy linear KF."""
+"""NEES / NIS / ANEES (estimator/smoothing/consistency.py) against scipy.stats and a FilterPy linear KF."""
 
 import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 from scipy.spatial.transform import Rotation
 
-from estimator.consistency import (
+from estimator.core.layout import eskf_layout
+from estimator.smoothing.consistency import (
     anees,
     anees_report,
     chi2_bounds,
@@ -16,7 +17,6 @@ from estimator.consistency import (
     nis_report,
     subset_indices,
 )
-from estimator.layout import eskf_layout
 
 
 @pytest.mark.parametrize("dof,lo,hi", [(9, 7.55, 10.58), (15, 13.10, 17.02), (22, 19.69, 24.44)])

@@ -12,7 +12,7 @@ import json
 import numpy as np
 import pytest
 
-from estimator.consistency import chi2_bounds
+from estimator.smoothing.consistency import chi2_bounds
 from hil.run import RunConfig, run
 from hil.scenario import load_scenario
 from tools.cli import main
@@ -42,7 +42,7 @@ def test_report_has_nees_and_nis_with_bounds(tmp_path, capsys):
 
 def test_per_block_normalised_errors_are_of_order_one(res):
     """Each error-state block, normalised by its own σ, has a mean square of order 1 (not 10⁴)."""
-    from estimator.consistency import error_state
+    from estimator.smoothing.consistency import error_state
 
     log, truth = res.raw["state_log"], res.raw["error_truth"]
     L = log["layout"]

@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 from numba import njit
 
-from estimator import eskf_kernels as K
-from estimator.eskf import Eskf, fuse_direct
-from estimator.eskf_jacobians import J_errdot_err, J_errdot_noise, discrete_F, discrete_Q, noise_layout
-from estimator.layout import eskf_layout
-from estimator.so3 import euler_to_quat, quat_log, quat_mul
+from estimator.core.layout import eskf_layout
+from estimator.core.so3 import euler_to_quat, quat_log, quat_mul
+from estimator.eskf import kernels as K
+from estimator.eskf.filter import Eskf, fuse_direct
+from estimator.eskf.jacobians import J_errdot_err, J_errdot_noise, discrete_F, discrete_Q, noise_layout
 
 G0 = 9.80665
 
@@ -35,7 +35,7 @@ def _qmul(a, b):
 
 
 def _rot(q):
-    from estimator.eskf_jacobians import _rot as r
+    from estimator.eskf.jacobians import _rot as r
     return r(q)
 
 
@@ -251,8 +251,8 @@ def test_variance_floor_engages_in_float32():
 IR_SCRIPT = textwrap.dedent("""
     import numpy as np
     from numba.core import types as nbtypes
-    from estimator import eskf_kernels as K
-    from estimator.eskf import Eskf, predict_direct
+    from estimator.eskf import kernels as K
+    from estimator.eskf.filter import Eskf, predict_direct
     f = Eskf(dtype=np.float32)
     for k in range(1, 300):
         f.imu(k * 1000, np.zeros(3), np.array([0, 0, -9.80665]))
@@ -315,7 +315,7 @@ def test_float32_integration_tracks_float64_closely():
 ALLOC_SCRIPT = textwrap.dedent("""
     import numpy as np
     from numba.core.runtime import rtsys
-    from estimator.eskf import Eskf, run_batch
+    from estimator.eskf.filter import Eskf, run_batch
     G0 = 9.80665
     def make(n):
         t = (np.arange(n, dtype=np.int64) + 1) * 1000
@@ -356,7 +356,7 @@ def test_no_allocation_in_the_compiled_loop():
 
 # ------------------------------------------------------------------------ packed buffers
 def test_packed_views_tile_the_two_buffers_and_match_the_kernel_views():
-    from estimator.layout import ESKF_PACK
+    from estimator.core.layout import ESKF_PACK
 
     f = Eskf(layout="eskf", dtype=np.float32)
     fb, ib = f._fb, f._ib

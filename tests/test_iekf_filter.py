@@ -1,4 +1,4 @@
-"""The iterated ESKF in the ESKF's own fusion path (estimator/iekf_kernels.py, ``--filter iekf``).
+"""The iterated ESKF in the ESKF's own fusion path (estimator/eskf/iterated_update.py, ``--filter iekf``).
 
 * with one step (``iekf_max_iter = 1``) the iterated kernel is the plain ESKF fusion, bit for bit,
   also through the delayed horizon; linear models (baro, GNSS without lever arm) are not iterated;
@@ -19,8 +19,8 @@ import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from estimator.eskf import Eskf, EskfConfig, fuse_direct, run_batch
-from estimator.status import MEAS
+from estimator.core.status import MEAS
+from estimator.eskf.filter import Eskf, EskfConfig, fuse_direct, run_batch
 
 G = np.array([0.0, 0.0, -9.80665])
 LEVER = (0.8, -0.5, -0.3)

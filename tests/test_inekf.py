@@ -17,12 +17,12 @@ import scipy.linalg as sla
 from numba import njit
 from scipy.spatial.transform import Rotation
 
-from estimator import inekf_kernels as K
-from estimator import se23
-from estimator.eskf import EskfConfig
-from estimator.inekf import Inekf, inekf_layout
-from estimator.params import IV, PRM
-from estimator.status import MEAS
+from estimator.core import se23
+from estimator.core.params import IV, PRM
+from estimator.core.status import MEAS
+from estimator.eskf.filter import EskfConfig
+from estimator.inekf import kernels as K
+from estimator.inekf.filter import Inekf, inekf_layout
 
 L = inekf_layout()
 N = L.ndx
@@ -720,8 +720,8 @@ _ALLOC_SCRIPT = r"""
 import numpy as np
 from numba import njit
 from numba.core.runtime import rtsys
-from estimator import inekf_kernels as K
-from estimator.inekf import Inekf
+from estimator.inekf import kernels as K
+from estimator.inekf.filter import Inekf
 
 @njit
 def loop(fb, ib, st, t0, n, g, a, z, r):

@@ -1,4 +1,4 @@
-"""Iterated update (estimator/iterated.py): its fixed point is the single-step MAP.
+"""Iterated update (estimator/eskf/gauss_newton.py): its fixed point is the single-step MAP.
 
 The MAP is computed independently with scipy.optimize.least_squares on the stacked whitened
 residual [P^-½ (x ⊟ x̄); R^-½ (z − h(x))]; rotations on the scipy side use
@@ -11,7 +11,7 @@ from filterpy.kalman import KalmanFilter
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from estimator.iterated import IT_ARMIJO, IT_CONVERGED, IT_GN, IT_LM
+from estimator.eskf.gauss_newton import IT_ARMIJO, IT_CONVERGED, IT_GN, IT_LM
 from tests.iterated_models import map_update
 
 TIGHT = dict(xtol=1e-15, ftol=1e-15, gtol=1e-15)
@@ -200,7 +200,7 @@ def test_default_four_iterations_close_most_of_the_gap():
 
 # ---------------------------------------------------------------- the ESKF's own state and models
 def eskf_pair(seed, yaw_err=0.0):
-    from estimator.eskf import Eskf
+    from estimator.eskf.filter import Eskf
     rng = np.random.default_rng(seed)
     f = Eskf(layout="eskf")
     L = f.layout
@@ -224,8 +224,8 @@ def eskf_pair(seed, yaw_err=0.0):
 
 def test_iterated_eskf_gnss_pos_is_the_eskf_update():
     """Linear in the error state: one Gauss-Newton step is the ESKF's fusion (reset included to first order)."""
-    from estimator.eskf import Eskf, fuse_direct
-    from estimator.rts import eskf_minus
+    from estimator.eskf.filter import Eskf, fuse_direct
+    from estimator.smoothing.rts import eskf_minus
     from tests.iterated_eskf import EskfIterated
     f, rng = eskf_pair(0)
     g = Eskf(layout="eskf")
@@ -242,7 +242,7 @@ def test_iterated_eskf_gnss_pos_is_the_eskf_update():
 
 
 def test_iterated_eskf_mag_with_a_large_heading_error_reaches_the_map():
-    from estimator.rts import eskf_minus, eskf_plus
+    from estimator.smoothing.rts import eskf_minus, eskf_plus
     from tests.iterated_eskf import EskfIterated
     f, rng = eskf_pair(1, yaw_err=0.4)
     L = f.layout

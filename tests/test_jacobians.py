@@ -7,14 +7,14 @@ on random states including 89° pitch.
 import numpy as np
 import pytest
 
-from estimator.eskf import Eskf
-from estimator.layout import eskf_layout
+from estimator.core.layout import eskf_layout
+from estimator.core.params import PRM
+from estimator.core.so3 import euler_to_quat, quat_exp, quat_mul
+from estimator.eskf.filter import Eskf
 from estimator.models.baro import baro_model
 from estimator.models.gnss_pos import gnss_pos_model
 from estimator.models.gnss_vel import gnss_vel_model
 from estimator.models.mag import mag_model
-from estimator.params import PRM
-from estimator.so3 import euler_to_quat, quat_exp, quat_mul
 
 MODELS = {"gnss_pos": gnss_pos_model, "gnss_vel": gnss_vel_model, "baro": baro_model, "mag": mag_model}
 

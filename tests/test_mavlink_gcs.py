@@ -31,7 +31,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import common as mavlink2
 
-from estimator.params import PRM, new_params
+from estimator.core.params import PRM, new_params
 from firmware_sim.gcs import CAPABILITIES, Gcs
 from firmware_sim.mav_params import (
     SPECS,
@@ -409,7 +409,7 @@ def test_stream_table_rates_and_payloads(lockstep_run, isolated_mavutil):
 
 
 def test_set_message_interval_rounds_to_whole_ticks(tmp_path, isolated_mavutil):
-    from estimator.eskf import EskfConfig
+    from estimator.eskf.filter import EskfConfig
     from firmware_sim.estimator_task import EstimatorTask
     from firmware_sim.telemetry import TelemetryTask
 
@@ -524,7 +524,7 @@ def test_statustext_follows_health_transitions(tmp_path, isolated_mavutil):
 
 
 def test_gcs_message_interval_commands_drive_the_stream_table(tmp_path, isolated_mavutil):
-    from estimator.eskf import EskfConfig
+    from estimator.eskf.filter import EskfConfig
     from firmware_sim.estimator_task import EstimatorTask
     from firmware_sim.telemetry import TelemetryTask
 
@@ -733,7 +733,7 @@ def test_ftp_requests_get_an_immediate_nak(tmp_path, isolated_mavutil):
 
 
 def test_request_message_245_is_answered(tmp_path, isolated_mavutil):
-    from estimator.eskf import EskfConfig
+    from estimator.eskf.filter import EskfConfig
     from firmware_sim.estimator_task import EstimatorTask
     from firmware_sim.telemetry import TelemetryTask
 

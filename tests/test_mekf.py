@@ -10,15 +10,15 @@ import pytest
 from scipy.linalg import expm
 from scipy.spatial.transform import Rotation as Rot
 
-from estimator import mekf_kernels as K
-from estimator.layout import eskf_layout, mekf_layout
-from estimator.mekf import Mekf, MekfConfig, mekf_accel_bias_layout
+from estimator.core.layout import eskf_layout, mekf_layout
+from estimator.core.params import MPRM, PRM, new_mekf_params, new_params
+from estimator.core.so3 import euler_to_quat, quat_exp, quat_log, quat_mul
+from estimator.core.status import FUSE_REJECT_ACCEL_NORM, FUSE_REJECT_NONFINITE, MEAS
+from estimator.mekf import kernels as K
+from estimator.mekf.filter import Mekf, MekfConfig, mekf_accel_bias_layout
 from estimator.models.gravity import gravity_model
 from estimator.models.heading import heading_model, mag_heading_model
 from estimator.models.mag import mag_model
-from estimator.params import MPRM, PRM, new_mekf_params, new_params
-from estimator.so3 import euler_to_quat, quat_exp, quat_log, quat_mul
-from estimator.status import FUSE_REJECT_ACCEL_NORM, FUSE_REJECT_NONFINITE, MEAS
 
 G = 9.80665
 M_N = np.array([0.215, 0.014, 0.433])

@@ -1,4 +1,4 @@
-"""RTS smoothing (estimator/rts.py, estimator/history.py): FilterPy, covariance order, manifold truth runs."""
+"""RTS smoothing (estimator/smoothing/rts.py, history.py): FilterPy, covariance order, manifold truth runs."""
 
 import numpy as np
 import pytest
@@ -6,10 +6,10 @@ import scipy.linalg
 from filterpy.kalman import KalmanFilter, rts_smoother
 from scipy.spatial.transform import Rotation
 
-from estimator.eskf import Eskf, EskfConfig
-from estimator.eskf_jacobians import discrete_Q
-from estimator.history import EskfHistory, step_direct
-from estimator.rts import eskf_minus, eskf_plus, rts_backward, rts_linear
+from estimator.eskf.filter import Eskf, EskfConfig
+from estimator.eskf.jacobians import discrete_Q
+from estimator.smoothing.history import EskfHistory, step_direct
+from estimator.smoothing.rts import eskf_minus, eskf_plus, rts_backward, rts_linear
 
 
 def min_gen_eig(A, B):

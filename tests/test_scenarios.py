@@ -42,7 +42,7 @@ def test_fault_scenarios_are_survived_and_counted(tmp_path, name):
         assert gnss["timeouts"] == 1 and gnss["stale_events"] == 0 and "gnss_timeout" not in rep["health"]["flags"]
     else:
         # every magnetometer sample of the 10 s window at 50 Hz is gated, none outside it: in 3-D for
-        # 5 s, then (aiding control, estimator/aid_control.py) as a heading, until the 3-D field
+        # 5 s, then (aiding control, estimator/eskf/aid_control.py) as a heading, until the 3-D field
         # passes again when the disturbance ends
         assert fus["mag"]["rejected"] + fus["heading"]["rejected"] == 500 and fus["heading"]["fused"] == 0
         c = rep["health"]["counters"]

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator.layout import eskf_layout
-from estimator.second_order import second_order_means
+from estimator.core.layout import eskf_layout
+from estimator.eskf.second_order import second_order_means
 
 N_MC = 400_000
 
@@ -89,7 +89,7 @@ def test_no_bias_blocks_no_cross_terms():
 
 
 def _eskf_with_cross_cov(second_order: bool):
-    from estimator.eskf import Eskf, EskfConfig
+    from estimator.eskf.filter import Eskf, EskfConfig
 
     f = Eskf(EskfConfig(second_order=second_order), layout="eskf")
     L = f.layout
@@ -104,8 +104,8 @@ def _eskf_with_cross_cov(second_order: bool):
 
 
 def test_kernel_applies_the_terms_only_when_enabled_and_always_decays_the_gnss_bias():
-    from estimator.eskf import predict_direct
-    from estimator.eskf_kernels import nominal_step
+    from estimator.eskf.filter import predict_direct
+    from estimator.eskf.kernels import nominal_step
 
     dt = 0.01
     f_meas = np.array([0.0, 0.0, -9.80665])

@@ -48,7 +48,7 @@ def test_replay_reproduces_the_online_filter():
     t_k = hist.t_us[:hist.n]
     slow = np.concatenate([np.arange(L.ndx)[L.dx[b]] for b in ("gyro_bias", "accel_bias", "mag_bias",
                                                                  "baro_bias", "gnss_bias")])
-    from estimator.consistency import error_state
+    from estimator.smoothing.consistency import error_state
     checked = 0
     for j in range(log["t_us"].size):
         th = log["t_horizon_us"][j]

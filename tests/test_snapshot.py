@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from estimator.snapshot import SNAP, SNAP_LEN, euler_sigma_rad, nav_snapshot
+from estimator.core.snapshot import SNAP, SNAP_LEN, euler_sigma_rad, nav_snapshot
 
 
 def _euler_rpy(R: Rotation) -> np.ndarray:

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator import so3
+from estimator.core import so3
 
 rng = np.random.default_rng(42)
 

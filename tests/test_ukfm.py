@@ -1,12 +1,12 @@
-"""UKF-M (estimator/ukfm.py) against the ESKF on a nearly linear, low-noise problem with known truth."""
+"""UKF-M (estimator/ukfm/ukf.py) against the ESKF on a nearly linear, low-noise problem with known truth."""
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from estimator.consistency import error_state, nees_report
-from estimator.eskf import Eskf, EskfConfig, fuse_direct, predict_direct
-from estimator.ukfm import Ukfm
+from estimator.eskf.filter import Eskf, EskfConfig, fuse_direct, predict_direct
+from estimator.smoothing.consistency import error_state, nees_report
+from estimator.ukfm.ukf import Ukfm
 
 
 def quat(rot):
@@ -18,7 +18,7 @@ def side_by_side(seed=0, T_s=20.0, dt=0.01, layout="eskf15"):
     """ESKF (predict_direct/fuse_direct) and UKF-M on the same IMU, GNSS, magnetometer (and baro) data.
 
     With the 22-state layout the GNSS Gauss-Markov τ is made very long: the ESKF holds that bias's
-    mean between fixes while UKF-M decays it (ukfm_kernels.py), a model difference, not a UKF one.
+    mean between fixes while UKF-M decays it (ukfm/kernels.py), a model difference, not a UKF one.
     """
     rng = np.random.default_rng(seed)
     cfg = EskfConfig(gnss_bias_tau_s=1e6)

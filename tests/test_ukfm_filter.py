@@ -9,8 +9,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from estimator.eskf import EskfConfig
-from estimator.ukfm_filter import UkfmFilter
+from estimator.eskf.filter import EskfConfig
+from estimator.ukfm.filter import UkfmFilter
 from hil.run import RunConfig, run
 from hil.scenario import load_scenario
 from tools.report import metrics, nees_summary

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from filterpy.kalman import KalmanFilter
 
-from estimator.status import FUSE_OK, FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, new_status
-from estimator.update import cholesky_inplace, cholesky_solve, kalman_update
+from estimator.core.status import FUSE_OK, FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, new_status
+from estimator.core.update import cholesky_inplace, cholesky_solve, kalman_update
 
 
 def work(n):

@@ -93,9 +93,9 @@ class NumpyEskf15:
 def bench_kernels(quick: bool = False) -> list[dict]:
     from filterpy.kalman import KalmanFilter
 
-    from estimator import eskf_kernels as K
-    from estimator.eskf import Eskf, fuse_direct
-    from estimator.status import MEAS_GNSS_POS
+    from estimator.core.status import MEAS_GNSS_POS
+    from estimator.eskf import kernels as K
+    from estimator.eskf.filter import Eskf, fuse_direct
 
     n_calls = 2000 if quick else 20000
     dt = 0.001
@@ -158,7 +158,7 @@ def bench_kernels(quick: bool = False) -> list[dict]:
 
 def bench_inekf(n_calls: int) -> list[dict]:
     """InEKF predict through its per-sample entry point (horizon + output predictor, no fusion)."""
-    from estimator.inekf import Inekf
+    from estimator.inekf.filter import Inekf
 
     gyro = np.array([0.01, -0.02, 0.03])
     accel = np.array([0.1, 0.05, -G])
@@ -181,7 +181,7 @@ def bench_mekf(n_calls: int) -> list[dict]:
     """MEKF (attitude + gyro bias) vs the ``ahrs`` package EKF (gyro + accel + mag per call)."""
     from ahrs.filters import EKF
 
-    from estimator.mekf import Mekf, MekfConfig
+    from estimator.mekf.filter import Mekf, MekfConfig
 
     out = []
     gyro = np.array([0.01, -0.02, 0.03])

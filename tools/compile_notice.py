@@ -56,7 +56,7 @@ def warm_kernels(filter_name: str, dtype: str, quiet: bool = False, stream=None)
     """
     import numpy as np
 
-    from estimator.eskf import EskfConfig
+    from estimator.eskf.filter import EskfConfig
     from firmware_sim.estimator_task import EstimatorTask
 
     out = None if quiet else (stream if stream is not None else sys.stderr)

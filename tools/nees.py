@@ -2,7 +2,7 @@
 
 The run logs the delayed-horizon state and its covariance at 10 Hz (firmware_sim/state_log.py)
 and the true sensor errors (hil/error_truth.py). Here the true nominal state is assembled in the
-filter's own layout at each horizon time, and ``estimator.consistency`` does the rest (error
+filter's own layout at each horizon time, and ``estimator.smoothing.consistency`` does the rest (error
 ``x_true ⊟ x̂`` with the right, body-frame attitude error; NEES per subset by Cholesky solves).
 
 True values of the sensor-error blocks, matching the measurement models:
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.consistency import nees_subsets
+from estimator.smoothing.consistency import nees_subsets
 from firmware_sim.drivers import altitude_from_pressure
 from hil.isa import pressure_from_altitude
 
@@ -51,7 +51,7 @@ def true_nominal(state_log: dict, truth_log) -> np.ndarray:
 
 def nees_per_epoch(state_log: dict, truth_log) -> dict:
     """{"t_us": horizon times (n,), "9dof"|"core15"|"full": NEES (n,)}."""
-    from estimator.consistency import error_state
+    from estimator.smoothing.consistency import error_state
 
     L = state_log["layout"]
     e = error_state(L, state_log["x"], true_nominal(state_log, truth_log))

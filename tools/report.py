@@ -84,7 +84,7 @@ def nees_summary(res, convergence_s: float) -> dict | None:
     log, truth = raw.get("state_log"), raw.get("error_truth")
     if log is None or truth is None or log["t_us"].size == 0:
         return None
-    from estimator.consistency import subset_indices
+    from estimator.smoothing.consistency import subset_indices
     from tools.nees import nees_per_epoch
 
     n = nees_per_epoch(log, truth)
@@ -102,8 +102,8 @@ def nis_summary(res) -> dict:
     """``{sensor: {mean, lower, upper, dof, count}}``: mean NIS of the fused measurements and its
     two-sided 95 % χ² bounds, ``χ²(0.025 / 0.975, dof · count) / count`` (NIS of rejected ones is
     not in the mean, as in PX4's innovation statistics)."""
-    from estimator.consistency import chi2_bounds
-    from estimator.status import MEAS_DIM
+    from estimator.core.status import MEAS_DIM
+    from estimator.smoothing.consistency import chi2_bounds
 
     out = {}
     for kind, rec in (res.fusion or {}).items():

@@ -5,7 +5,7 @@ A plain loop for accuracy and consistency checks; the campaign tool of a later i
     python -m tools.seeds [FILTER] [N] [--json FILE]
 
 prints the RMSE summary and, for ESKF runs, writes ``anees: {<subset>: {value, lower, upper, dof,
-runs, epochs_inside}}`` over the 10 Hz epochs in 5–60 s (estimator.consistency.anees_report).
+runs, epochs_inside}}`` over the 10 Hz epochs in 5–60 s (estimator.smoothing.consistency.anees_report).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def summarise(rows: list[dict]) -> dict:
 
 def anees(rows: list[dict], window_s: tuple[float, float] = ANEES_WINDOW_S) -> dict:
     """ANEES over the runs' common 10 Hz epochs with horizon time in ``window_s``."""
-    from estimator.consistency import SUBSETS, anees_report
+    from estimator.smoothing.consistency import SUBSETS, anees_report
 
     rows = [r for r in rows if "nees" in r]
     if not rows:

@@ -4,12 +4,12 @@ The run logs what its filter was given (firmware_sim/input_log.py): every accept
 every measurement with its sample time, and the state and covariance the filter started from.
 The replay drives a fresh ``Eskf`` with the run's own parameter array through the same compiled
 predict and fusion kernels (``predict_direct`` / ``fuse_direct``), recording the history the
-manifold RTS needs (estimator/history.py) at the covariance-prediction rate: one epoch per 10 IMU
+manifold RTS needs (estimator/smoothing/history.py) at the covariance-prediction rate: one epoch per 10 IMU
 samples (100 Hz), split where a measurement's sample time falls, so every measurement is fused at
 its own sample time. The replay predicts each epoch with the epoch's mean IMU sample (the online
 filter integrates every sample); that changes the filtered estimate by far less than its σ.
 
-The backward pass is ``estimator.rts.rts_eskf``: δ = x̂_{k+1|N} ⊟ x̂_{k+1|k}, x̂_{k|N} = x̂_{k|k} ⊞ C_k δ,
+The backward pass is ``estimator.smoothing.rts.rts_eskf``: δ = x̂_{k+1|N} ⊟ x̂_{k+1|k}, x̂_{k|N} = x̂_{k|k} ⊞ C_k δ,
 C_k from a linear solve. The smoothed states are then put on estimate.csv's rows (linear in
 velocity and position, slerp in attitude) and written to smoothed.csv with the same columns.
 
@@ -27,8 +27,8 @@ EPOCH_SAMPLES = 10
 
 def replay_history(log, layout: str, cfg, prm):
     """Replay ``log`` through a fresh ESKF and return its filled ``EskfHistory``."""
-    from estimator.eskf import Eskf
-    from estimator.history import EskfHistory, step_direct
+    from estimator.eskf.filter import Eskf
+    from estimator.smoothing.history import EskfHistory, step_direct
 
     if log.x0 is None:
         raise ValueError("the filter never aligned: nothing to smooth")
@@ -81,7 +81,7 @@ def _slerp_rows(q0, q1, a):
 
 def _euler_sigma_deg(q, P_att):
     """1-σ roll, pitch, yaw (deg) per row, by the estimator task's own first-order formula."""
-    from estimator.snapshot import euler_sigma_rad
+    from estimator.core.snapshot import euler_sigma_rad
 
     return np.degrees(np.array([euler_sigma_rad(q[i], P_att[i]) for i in range(q.shape[0])]).reshape(-1, 3))
 

@@ -5,7 +5,7 @@ h(x) = −p_d + b_baro ;  ∂h/∂δp_d = −1, ∂h/∂δb_baro = 1
 
 from numba import njit
 
-from ..layout import BLK_BAROB, BLK_POS
+from estimator.core.layout import BLK_BAROB, BLK_POS
 
 
 @njit(cache=True)

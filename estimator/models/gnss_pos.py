@@ -6,9 +6,9 @@ h(x) = p_ned + R(q) l_b + b_gnss          (l_b: antenna position in body FRD, m)
 
 from numba import njit
 
-from ..layout import BLK_ATT, BLK_GNSSB, BLK_POS
-from ..params import PRM_LEVER_X
-from ..so3 import quat_to_rot
+from estimator.core.layout import BLK_ATT, BLK_GNSSB, BLK_POS
+from estimator.core.params import PRM_LEVER_X
+from estimator.core.so3 import quat_to_rot
 
 
 @njit(cache=True)

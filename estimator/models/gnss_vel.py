@@ -6,9 +6,9 @@ h(x) = v_ned + R(q) (ω × l_b),  ω = ω_m − b_g (ω_m: the newest gyro sampl
 
 from numba import njit
 
-from ..layout import BLK_ATT, BLK_BG, BLK_VEL
-from ..params import PRM_GYRO_MEAS_X, PRM_LEVER_X
-from ..so3 import quat_to_rot
+from estimator.core.layout import BLK_ATT, BLK_BG, BLK_VEL
+from estimator.core.params import PRM_GYRO_MEAS_X, PRM_LEVER_X
+from estimator.core.so3 import quat_to_rot
 
 
 @njit(cache=True)

@@ -21,14 +21,14 @@ model gets right. It is observable against a kinematic acceleration once the hea
 
 A coordinated turn is why the kinematic term matters: there the specific force stays along body
 z, so the plain model (a_n = 0) pulls the estimate toward wings-level. The MEKF also gates the
-update on |‖f_m‖ − ‖h(x̂)‖| (PX4 ``attitude_estimator_q``'s norm test), see mekf_kernels.py.
+update on |‖f_m‖ − ‖h(x̂)‖| (PX4 ``attitude_estimator_q``'s norm test), see mekf/kernels.py.
 """
 
 from numba import njit
 
-from ..layout import BLK_ATT, BLK_BA, BLK_BG
-from ..params import MPRM_GRAV_A_N, MPRM_GRAV_V_B, PRM_GRAVITY, PRM_GYRO_MEAS_X
-from ..so3 import quat_to_rot
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG
+from estimator.core.params import MPRM_GRAV_A_N, MPRM_GRAV_V_B, PRM_GRAVITY, PRM_GYRO_MEAS_X
+from estimator.core.so3 import quat_to_rot
 
 
 @njit(cache=True)

@@ -21,9 +21,9 @@ non-finite status bit and leaves the state untouched.
 import numpy as np
 from numba import njit
 
-from ..layout import BLK_ATT
-from ..params import PRM_MAG_N
-from ..so3 import quat_to_rot
+from estimator.core.layout import BLK_ATT
+from estimator.core.params import PRM_MAG_N
+from estimator.core.so3 import quat_to_rot
 
 
 @njit(cache=True)

@@ -6,9 +6,9 @@ With q = q̂ ⊗ Exp(δθ): R(q)ᵀ ≈ (I − [δθ]×) R̂ᵀ, so ∂h/∂δθ
 
 from numba import njit
 
-from ..layout import BLK_ATT, BLK_MAGB
-from ..params import PRM_MAG_N
-from ..so3 import quat_to_rot
+from estimator.core.layout import BLK_ATT, BLK_MAGB
+from estimator.core.params import PRM_MAG_N
+from estimator.core.so3 import quat_to_rot
 
 
 @njit(cache=True)

@@ -24,9 +24,7 @@ sample otherwise.
 import numpy as np
 from numba import njit
 
-from .aid_control import aid_start, gnss_control, is_gnss, mag_control, mag_fallback_fuse
-from .iekf_kernels import fuse_plain, iekf_applies, iekf_fuse, it_rows
-from .kernel_common import (
+from estimator.core.kernel_common import (
     add_bias_noise,
     fmat,
     fmat_nonrt,
@@ -43,8 +41,8 @@ from .kernel_common import (
     ring_tail,
     status_view,
 )
-from .layout import BLK_ATT, BLK_BA, BLK_BG, BLK_COMP, BLK_GNSSB, BLK_POS, BLK_VEL, ESKF_PACK
-from .params import (
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG, BLK_COMP, BLK_GNSSB, BLK_POS, BLK_VEL, ESKF_PACK
+from estimator.core.params import (
     IV_BAD_DT,
     IV_BAD_IMU,
     IV_COUNT,
@@ -73,16 +71,18 @@ from .params import (
     PRM_ITERATED,
     PRM_SECOND_ORDER,
 )
-from .second_order import second_order_means
-from .so3 import quat_exp_s, quat_expm1_s, quat_mul_s, quat_rot_s
-from .status import MAX_MEAS_DIM, MEAS_GNSS_POS, MEAS_MAG
+from estimator.core.so3 import quat_exp_s, quat_expm1_s, quat_mul_s, quat_rot_s
+from estimator.core.status import MAX_MEAS_DIM, MEAS_GNSS_POS, MEAS_MAG
+from estimator.eskf.aid_control import aid_start, gnss_control, is_gnss, mag_control, mag_fallback_fuse
+from estimator.eskf.iterated_update import fuse_plain, iekf_applies, iekf_fuse, it_rows
+from estimator.eskf.second_order import second_order_means
 
 MAX_HCOLS = 12
 IMU_COLS = 7         # IMU ring rows: gyro (3), accel (3), 1 = sample / 0 = held across a gap
 ACC_LEN = 7          # Σω (3), Σf (3), Σdt
 
 
-WORK_ROWS = 41       # rows of the plain update; the iterated update's rows follow (iekf_kernels.it_rows)
+WORK_ROWS = 41       # rows of the plain update; the iterated update's rows follow (eskf.iterated_update.it_rows)
 
 # ``iterated``, the last argument of the kernels that can fuse, selects what is compiled, not what
 # runs: None compiles the single-step update only (numba prunes ``iterated is not None`` on a None
@@ -93,8 +93,8 @@ WORK_ROWS = 41       # rows of the plain update; the iterated update's rows foll
 # the callees' modules in and runs the whole LLVM pipeline once per compiled function), so each
 # level of wrappers costs a full pass over everything below it. The functions with a single
 # compiled caller (eskf_step in eskf_imu, _fuse_due, _unpack_nonrt, eskf_push_meas, eskf_start,
-# iekf_kernels.fuse_plain and _model, _work_views, gap_cov, horizon_mean_terms, the small helpers
-# of update.py and of aid_control.py) are inlined at the numba IR level instead. fuse_one stays
+# eskf.iterated_update.fuse_plain and _model, _work_views, gap_cov, horizon_mean_terms, the small helpers
+# of update.py and of eskf/aid_control.py) are inlined at the numba IR level instead. fuse_one stays
 # a compiled function: the pruning of ``iterated`` happens there, on its own argument. Inlining is
 # not free either: numba copies the callee's IR (and redoes its own inlining) at every inlined
 # call site, so a large callee with several sites (_fuse_controlled under the two _fuse_due sites
@@ -348,7 +348,7 @@ def cov_predict(P, x, lay, prm, w0, w1, w2, f0, f1, f2, dt, A):
 # --------------------------------------------------------------------------------------------
 # error injection and reset
 # --------------------------------------------------------------------------------------------
-# inject (x ← x ⊞ dx, then the reset P ← G P Gᵀ) lives in iekf_kernels.py, shared with the
+# inject (x ← x ⊞ dx, then the reset P ← G P Gᵀ) lives in eskf/iterated_update.py, shared with the
 # iterated update; it is imported above.
 
 
@@ -360,7 +360,7 @@ def fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_m
     """Build the model for measurement ``kind``, run the shared update, inject on success.
 
     With ``prm[iterated]`` set, nonlinear models go through the iterated update instead
-    (iekf_kernels.py: same gate, status record and Joseph form). Scratch: ``wk`` (see _work_views,
+    (eskf/iterated_update.py: same gate, status record and Joseph form). Scratch: ``wk`` (see _work_views,
     the iterated rows after them), ``hcols`` (second half: the iterated update's) and row 0 of
     ``Pw`` for dx = K y. ``iterated``: None or an int, see WORK_ROWS.
     """
@@ -384,7 +384,7 @@ def horizon_mean_terms(x, P, lay, prm, f0, f1, f2, dt):
     integration leaves out, applied to the horizon state with P from the interval's start:
 
     * the GNSS Gauss-Markov bias decays in the mean, E[b] ← e^{−Δt/τ} E[b] (the model its Φ uses);
-    * with ``prm[second_order]`` set, the second-order means of second_order.py: Δv (the 1 − cos
+    * with ``prm[second_order]`` set, the second-order means of eskf/second_order.py: Δv (the 1 − cos
       and δθ × δb_a terms) and the attitude drift −½ E[δθ × δb_g] Δt.
 
     ``f`` is the interval's mean bias-corrected specific force (body), ``dt`` its length (s).
@@ -446,7 +446,7 @@ def _repropagate(x, xo, lay, prm, iv, imu_t, imu_d):
 
 @njit(cache=True)
 def _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated):
-    """``fuse_one`` under the aiding control of aid_control.py: the magnetometer in its current
+    """``fuse_one`` under the aiding control of eskf/aid_control.py: the magnetometer in its current
     mode, and the continue / reset / fallback decision after a GNSS or magnetometer attempt."""
     HP, Kt, Bt, S, G, Hc, R, u, y = _work_views(wk)
     if kind == MEAS_MAG and iv[IV_MAG_MODE] != 0:

@@ -3,7 +3,7 @@
 Same structure as the ESKF firmware filter, so the two compare on the same SITL runs:
 
 * every IMU sample goes into a ring buffer and advances the current-time output state ``xo``
-  (the ESKF's own nominal integration, ``eskf_kernels.nominal_step``);
+  (the ESKF's own nominal integration, ``eskf.kernels.nominal_step``);
 * the horizon runs ``delay_us`` behind the newest sample. It predicts the sigma points over each
   covariance interval (``cov_decim`` samples, 10 ms by default) with the interval's mean sample,
   and splits an interval where a queued measurement's sample time falls, so every measurement is
@@ -26,13 +26,13 @@ import math
 
 import numpy as np
 
-from . import eskf_kernels as EK
-from .align import initial_covariance, initial_nominal
-from .eskf import EskfConfig
-from .kernel_common import imu_sample_ok
-from .params import PRM
-from .status import FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, MEAS, MEAS_DIM, new_status
-from .ukfm import KINDS, Ukfm
+from estimator.core.align import initial_covariance, initial_nominal
+from estimator.core.kernel_common import imu_sample_ok
+from estimator.core.params import PRM
+from estimator.core.status import FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, MEAS, MEAS_DIM, new_status
+from estimator.eskf import kernels as EK
+from estimator.eskf.filter import EskfConfig
+from estimator.ukfm.ukf import KINDS, Ukfm
 
 
 class UkfmFilter:

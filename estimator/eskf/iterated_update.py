@@ -1,6 +1,6 @@
 """The iterated ESKF update inside the ESKF's own fusion path (``--filter iekf``). Numba, dtype-generic.
 
-``fuse_one`` (eskf_kernels.py) calls ``iekf_fuse`` instead of the single-step update when
+``fuse_one`` (eskf/kernels.py) calls ``iekf_fuse`` instead of the single-step update when
 ``prm[iterated]`` is set and the measurement model is nonlinear in the error state. It minimises
 the same single-step MAP cost as iterated.py (He, Xu & Zhang 2021, the IKFoM form)::
 
@@ -51,17 +51,17 @@ Numba cache trap: slot constants come from params.py / layout.py / status.py (``
 import numpy as np
 from numba import njit
 
-from .iterated import accept_trial
-from .kernel_common import add_block, attitude_reset
-from .layout import BLK_ATT, BLK_BAROB, BLK_COMP
-from .models.baro import baro_model
-from .models.gnss_pos import gnss_pos_model
-from .models.gnss_vel import gnss_vel_model
-from .models.mag import mag_model
-from .params import PRM_IEKF_LM_TAU, PRM_IEKF_MAX_ITER, PRM_IEKF_MODE, PRM_IEKF_TOL, PRM_LEVER_X
-from .so3 import quat_exp_s, quat_log_s, quat_mul_s
-from .status import MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL
-from .update import cholesky_inplace, cholesky_solve, innovation_cov, innovation_nis, kalman_update
+from estimator.core.kernel_common import add_block, attitude_reset
+from estimator.core.layout import BLK_ATT, BLK_BAROB, BLK_COMP
+from estimator.core.params import PRM_IEKF_LM_TAU, PRM_IEKF_MAX_ITER, PRM_IEKF_MODE, PRM_IEKF_TOL, PRM_LEVER_X
+from estimator.core.so3 import quat_exp_s, quat_log_s, quat_mul_s
+from estimator.core.status import MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL
+from estimator.core.update import cholesky_inplace, cholesky_solve, innovation_cov, innovation_nis, kalman_update
+from estimator.eskf.gauss_newton import accept_trial
+from estimator.models.baro import baro_model
+from estimator.models.gnss_pos import gnss_pos_model
+from estimator.models.gnss_vel import gnss_vel_model
+from estimator.models.mag import mag_model
 
 IEKF_GN, IEKF_LM, IEKF_ARMIJO = 0, 1, 2
 IEKF_MODES = {"gn": IEKF_GN, "lm": IEKF_LM, "armijo": IEKF_ARMIJO}
@@ -292,12 +292,12 @@ def _lin_cost(L, n, d, uu, y, Hc, hcols, nh, r, m, e, tmp):
 # --------------------------------------------------------------------------------------------
 # the iterated fusion
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")   # thin: one compiled level fewer (eskf_kernels WORK_ROWS)
+@njit(cache=True, inline="always")   # thin: one compiled level fewer (eskf.kernels WORK_ROWS)
 def fuse_plain(x, P, prm, lay, st, hcols, kind, t_us, z, r, gate, var_min, var_max,
                HP, Kt, Bt, S, G, Hc, R, u, y, dx):
     """The ESKF's single-step fusion of measurement ``kind`` (0–3: GNSS position / velocity, baro,
     mag): model, the shared ``kalman_update``, injection with the reset on success, the step
-    counted (n_iter = 1); returns the FUSE_* code. Used by eskf_kernels.fuse_one and as the
+    counted (n_iter = 1); returns the FUSE_* code. Used by eskf.kernels.fuse_one and as the
     fallback of ``iekf_fuse``; work arrays as ``kalman_update``'s, dx (n) gets K y."""
     m, nh = _model(kind, x, lay, prm, z, y, Hc, hcols, R)
     code = kalman_update(P, y, Hc, hcols, nh, r, m, gate, var_min, var_max, dx, S, G, HP, Kt, Bt, u, st, kind, t_us)

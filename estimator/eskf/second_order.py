@@ -33,8 +33,8 @@ from __future__ import annotations
 
 from numba import njit
 
-from .layout import BLK_ATT, BLK_BA, BLK_BG
-from .so3 import quat_rot_s
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG
+from estimator.core.so3 import quat_rot_s
 
 
 @njit(cache=True)

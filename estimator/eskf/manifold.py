@@ -1,6 +1,6 @@
 """The ESKF's manifold retraction and its measurement models in dense form, for the sigma-point filter.
 
-Used by the UKF on the manifold (estimator/ukfm_kernels.py), which runs on an ESKF layout of any
+Used by the UKF on the manifold (estimator/ukfm/kernels.py), which runs on an ESKF layout of any
 size (offsets from ``lay``):
 
     x ⊞ δ  = [q ⊗ Exp(δθ), every other error block added]      (storage-only blocks untouched)
@@ -8,7 +8,7 @@ size (offsets from ``lay``):
 with the right, body-frame attitude error of the ESKF (CONVENTIONS.md). ``eskf_model`` gives the
 residual ``r = z − h(x)`` and the dense Jacobian ``H`` (m × ndx) of the ESKF's own models
 (estimator/models/), so a filter built on them cannot drift apart from the ESKF's fusion.
-(The inverse retraction is ``ukfm_kernels._local`` in the kernels and ``rts.eskf_minus`` in Python.)
+(The inverse retraction is ``ukfm.kernels._local`` in the kernels and ``rts.eskf_minus`` in Python.)
 
 Numba cache trap: the block dimensions below are module constants built from layout.py; after
 changing layout.py run ``make clean-cache`` (CONVENTIONS.md).
@@ -17,13 +17,13 @@ changing layout.py run ``make clean-cache`` (CONVENTIONS.md).
 import numpy as np
 from numba import njit
 
-from .layout import BLK, BLK_ATT, BLOCK_SLOTS, CORE15, OPTIONAL
-from .models.baro import baro_model
-from .models.gnss_pos import gnss_pos_model
-from .models.gnss_vel import gnss_vel_model
-from .models.mag import mag_model
-from .so3 import quat_exp_s, quat_mul_s
-from .status import MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL
+from estimator.core.layout import BLK, BLK_ATT, BLOCK_SLOTS, CORE15, OPTIONAL
+from estimator.core.so3 import quat_exp_s, quat_mul_s
+from estimator.core.status import MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL
+from estimator.models.baro import baro_model
+from estimator.models.gnss_pos import gnss_pos_model
+from estimator.models.gnss_vel import gnss_vel_model
+from estimator.models.mag import mag_model
 
 _dims = [0] * len(BLOCK_SLOTS)
 for _b in CORE15 + tuple(OPTIONAL.values()):

@@ -79,12 +79,16 @@ source: every constant is built from the array dtype), no fastmath.
 import numpy as np
 from numba import njit
 
-from .kernel_common import attitude_reset, imu_sample_ok, queue_oldest_due, queue_put, ring_tail, status_view
-from .layout import BLK_ATT, BLK_BA, BLK_BG
-from .models.gravity import gravity_model
-from .models.heading import heading_model, mag_heading_model
-from .models.mag import mag_model
-from .params import (
+from estimator.core.kernel_common import (
+    attitude_reset,
+    imu_sample_ok,
+    queue_oldest_due,
+    queue_put,
+    ring_tail,
+    status_view,
+)
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG
+from estimator.core.params import (
     IV_BAD_DT,
     IV_BAD_IMU,
     IV_COUNT,
@@ -121,9 +125,19 @@ from .params import (
     PRM_GYRO_MEAS_X,
     PRM_GYRO_NOISE,
 )
-from .so3 import quat_exp, quat_exp_s, quat_mul, quat_mul_s, quat_normalise, quat_rot_s, quat_to_rot
-from .status import FUSE_REJECT_ACCEL_NORM, MAX_MEAS_DIM, MEAS_GRAVITY, MEAS_HEADING, MEAS_MAG, status_dtype
-from .update import kalman_update
+from estimator.core.so3 import quat_exp, quat_exp_s, quat_mul, quat_mul_s, quat_normalise, quat_rot_s, quat_to_rot
+from estimator.core.status import (
+    FUSE_REJECT_ACCEL_NORM,
+    MAX_MEAS_DIM,
+    MEAS_GRAVITY,
+    MEAS_HEADING,
+    MEAS_MAG,
+    status_dtype,
+)
+from estimator.core.update import kalman_update
+from estimator.models.gravity import gravity_model
+from estimator.models.heading import heading_model, mag_heading_model
+from estimator.models.mag import mag_model
 
 MAX_HCOLS = 12
 # float accumulator array ``acc``

@@ -35,9 +35,9 @@ PARAM_NAMES = (
     # runtime slot written by the kernel: the newest raw gyro sample ω_m (rad/s), for the
     # lever-arm term of the GNSS velocity model
     "gyro_meas_x", "gyro_meas_y", "gyro_meas_z",
-    # 1: add the second-order mean terms to the propagation (second_order.py); 0: first order
+    # 1: add the second-order mean terms to the propagation (eskf/second_order.py); 0: first order
     "second_order",
-    # iterated update (iekf_kernels.py, ``--filter iekf``): 1 = iterate the nonlinear measurements
+    # iterated update (eskf/iterated_update.py, ``--filter iekf``): 1 = iterate the nonlinear measurements
     "iterated",
     "iekf_max_iter",     # steps per fusion, the final Gauss-Newton step included (1 = single-step ESKF)
     "iekf_tol",          # convergence: max |δ| of a step (tangent units: rad, m, m/s, gauss ...)
@@ -90,7 +90,7 @@ INT_NAMES = (
     "max_dt_us",
     "n_cov_predict",
     "meas_queue_min_us",  # earliest sample time in the measurement queue (int64 max if empty)
-    # aiding control (aid_control.py, EKF2's control_status): timeouts (0 = off), the last time
+    # aiding control (eskf/aid_control.py, EKF2's control_status): timeouts (0 = off), the last time
     # each aid source fused or was reset (horizon sample times), the magnetometer's fusion mode,
     # and the resets and fallbacks counted
     "gnss_reset_timeout_us",  # sustained GNSS rejection before position / velocity reset to the fix

@@ -13,7 +13,7 @@ are inlined into (and their constants frozen in) the callers' cached code. After
 like params.py / layout.py / status.py, run ``make clean-cache``.
 
 Boxing trap: numba keys a function's compilations by signature, not by NRT flag, so a helper that a
-non-NRT entry point calls (e.g. ``eskf_kernels.unpack``) may be reused as is when Python calls it,
+non-NRT entry point calls (e.g. ``eskf.kernels.unpack``) may be reused as is when Python calls it,
 and the views it returns then carry no meminfo. Read kernel views back inside compiled code only.
 """
 
@@ -23,8 +23,8 @@ from numba.core import cgutils
 from numba.core.imputils import impl_ret_borrowed
 from numba.extending import intrinsic, overload
 
-from .layout import BLK_BA, BLK_BAROB, BLK_BG, BLK_GNSSB, BLK_MAGB, HDR_STRIDE
-from .params import (
+from estimator.core.layout import BLK_BA, BLK_BAROB, BLK_BG, BLK_GNSSB, BLK_MAGB, HDR_STRIDE
+from estimator.core.params import (
     IV_COUNT,
     IV_HEAD,
     IV_IMU_OVF,
@@ -38,7 +38,7 @@ from .params import (
     PRM_GYRO_LIMIT,
     PRM_MAG_BIAS_RW,
 )
-from .status import status_dtype
+from estimator.core.status import status_dtype
 
 
 @intrinsic

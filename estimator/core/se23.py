@@ -15,7 +15,7 @@ callers stay float32. Quaternion helpers (Hamilton, [w, x, y, z]) are in so3.py.
 import numpy as np
 from numba import njit
 
-from .so3 import quat_exp, quat_log, quat_to_rot
+from estimator.core.so3 import quat_exp, quat_log, quat_to_rot
 
 
 @njit(cache=True)

@@ -19,7 +19,13 @@ PX4's ``innovation² / (gate² · S)``).
 import numpy as np
 from numba import njit
 
-from .status import FUSE_OK, FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, FUSE_REJECT_NOT_PD, FUSE_REJECT_NUMERIC
+from estimator.core.status import (
+    FUSE_OK,
+    FUSE_REJECT_GATE,
+    FUSE_REJECT_NONFINITE,
+    FUSE_REJECT_NOT_PD,
+    FUSE_REJECT_NUMERIC,
+)
 
 
 @njit(cache=True, inline="always")   # small: inlined into each caller (see kalman_update)

@@ -51,7 +51,7 @@ is J after the k-th accepted step (cost[0] at x̄).
 import numpy as np
 from numba import njit
 
-from .update import cholesky_inplace
+from estimator.core.update import cholesky_inplace
 
 IT_GN, IT_LM, IT_ARMIJO = 0, 1, 2
 # return codes
@@ -108,7 +108,7 @@ class IteratedWork:
 @njit(cache=True)
 def accept_trial(x, xt, v, vt, M, Mt, m, k):
     """The trial iterate becomes the current one with its linearisation: x ← xt (all of x),
-    v[:m] ← vt[:m], M[:m, :k] ← Mt[:m, :k] (it_advance: g, Hs; iekf_kernels: y, Hc)."""
+    v[:m] ← vt[:m], M[:m, :k] ← Mt[:m, :k] (it_advance: g, Hs; eskf.iterated_update: y, Hc)."""
     for i in range(x.shape[0]):
         x[i] = xt[i]
     for i in range(m):

@@ -1,6 +1,6 @@
 """UKF-M: the unscented filter on the manifold, a sigma-point peer of the ESKF.
 
-``Ukfm`` owns the arrays and calls the compiled kernels of ukfm_kernels.py (see there for the
+``Ukfm`` owns the arrays and calls the compiled kernels of ukfm/kernels.py (see there for the
 math). Same tuning (``EskfConfig``), same layouts (``eskf15``, ``eskf``), same right body-frame
 retraction and the ESKF's own measurement models, so the two compare state by state. Direct
 use (no delayed horizon)::
@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import ukfm_kernels as K
-from .eskf import Eskf, EskfConfig
-from .params import PRM
-from .status import MEAS, MEAS_DIM
+from estimator.core.params import PRM
+from estimator.core.status import MEAS, MEAS_DIM
+from estimator.eskf.filter import Eskf, EskfConfig
+from estimator.ukfm import kernels as K
 
 KINDS = ("gnss_pos", "gnss_vel", "baro", "mag")
 

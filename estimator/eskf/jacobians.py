@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .layout import StateLayout
-from .params import PRM
+from estimator.core.layout import StateLayout
+from estimator.core.params import PRM
 
 
 def _skew(v):

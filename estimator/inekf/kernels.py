@@ -60,7 +60,7 @@ p⁺ − o = Exp(φ)(p̂ − o) + J_l(φ) ρ_p), b⁺ = b̂ + δb. The error abo
 ξ' = Log(Exp(ξ) Exp(−δ)) ≈ J_l(δ)(ξ − δ), so the reset Jacobian is G = J_l(δ) ≈ I + ½ ad_δ on
 the ξ block (ad_δ = [[φ×, 0, 0], [ρ_v×, φ×, 0], [ρ_p×, 0, φ×]]) and P ← G P Gᵀ.
 
-**Delayed fusion** mirrors eskf_kernels.py (PX4 EKF2's horizon): ``x, P`` live ``delay_us`` behind
+**Delayed fusion** mirrors eskf/kernels.py (PX4 EKF2's horizon): ``x, P`` live ``delay_us`` behind
 the newest IMU sample; IMU samples wait in a ring; measurements wait in a queue with their own
 sample time and are fused when the horizon reaches it; the published ``xo`` is ``x`` propagated
 exactly through the buffered samples after a fusion, else advanced one sample. A sample with
@@ -81,7 +81,7 @@ numpy views into the same memory.
 import numpy as np
 from numba import njit
 
-from .kernel_common import (
+from estimator.core.kernel_common import (
     add_bias_noise,
     add_block,
     imu_sample_ok,
@@ -93,8 +93,8 @@ from .kernel_common import (
     ring_tail,
     view2,
 )
-from .layout import BLK_ATT, BLK_BA, BLK_BAROB, BLK_BG, BLK_GNSSB, BLK_MAGB, BLK_POS, BLK_VEL, BLOCK_SLOTS
-from .params import (
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BAROB, BLK_BG, BLK_GNSSB, BLK_MAGB, BLK_POS, BLK_VEL, BLOCK_SLOTS
+from estimator.core.params import (
     IV_BAD_DT,
     IV_BAD_IMU,
     IV_COUNT,
@@ -125,10 +125,10 @@ from .params import (
     PRM_LEVER_X,
     PRM_MAG_N,
 )
-from .se23 import so3_left_jacobian
-from .so3 import quat_exp, quat_exp_s, quat_mul, quat_mul_s, quat_normalise, quat_rot_s, quat_to_rot
-from .status import MAX_MEAS_DIM, MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL, MEAS_MAG
-from .update import kalman_update
+from estimator.core.se23 import so3_left_jacobian
+from estimator.core.so3 import quat_exp, quat_exp_s, quat_mul, quat_mul_s, quat_normalise, quat_rot_s, quat_to_rot
+from estimator.core.status import MAX_MEAS_DIM, MEAS_BARO, MEAS_GNSS_POS, MEAS_GNSS_VEL, MEAS_MAG
+from estimator.core.update import kalman_update
 
 MAX_HCOLS = 12
 ADDITIVE = (BLK_BG, BLK_BA, BLK_MAGB, BLK_BAROB, BLK_GNSSB)   # blocks with b = b̂ + δb
@@ -192,7 +192,7 @@ def ensure_cache_fresh() -> bool:
                 cache.flush()
             if obj.overloads:
                 obj.recompile()
-    warnings.warn("inekf_kernels: stale numba cache (slot numbers changed); recompiled", stacklevel=2)
+    warnings.warn("inekf.kernels: stale numba cache (slot numbers changed); recompiled", stacklevel=2)
     return True
 
 

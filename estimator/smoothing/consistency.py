@@ -24,7 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import chi2
 
-from .layout import StateLayout
+from estimator.core.layout import StateLayout
 
 SUBSETS = {
     "9dof": ("att", "vel", "pos"),

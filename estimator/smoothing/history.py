@@ -28,11 +28,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .eskf import Eskf, fuse_direct, predict_direct
-from .eskf_jacobians import discrete_F
-from .layout import StateLayout
-from .params import PRM
-from .rts import rts_eskf
+from estimator.core.layout import StateLayout
+from estimator.core.params import PRM
+from estimator.eskf.filter import Eskf, fuse_direct, predict_direct
+from estimator.eskf.jacobians import discrete_F
+from estimator.smoothing.rts import rts_eskf
 
 
 class EskfHistory:

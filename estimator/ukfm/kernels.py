@@ -29,11 +29,11 @@ eskf_manifold.eskf_model: h(x) = −(0 − h(x))), so lever arm and bias states 
 import numpy as np
 from numba import njit
 
-from .eskf_manifold import BLOCK_NDX, eskf_model, eskf_plus
-from .layout import BLK_ATT, BLK_BA, BLK_BG, BLK_GNSSB, BLK_POS, BLK_VEL
-from .params import PRM_GNSS_BIAS_TAU, PRM_GRAVITY
-from .so3 import quat_exp_s, quat_mul_s, quat_rot_s
-from .update import cholesky_inplace, cholesky_solve
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG, BLK_GNSSB, BLK_POS, BLK_VEL
+from estimator.core.params import PRM_GNSS_BIAS_TAU, PRM_GRAVITY
+from estimator.core.so3 import quat_exp_s, quat_mul_s, quat_rot_s
+from estimator.core.update import cholesky_inplace, cholesky_solve
+from estimator.eskf.manifold import BLOCK_NDX, eskf_model, eskf_plus
 
 
 @njit(cache=True)

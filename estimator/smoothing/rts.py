@@ -24,8 +24,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
 
-from .consistency import error_state
-from .layout import StateLayout
+from estimator.core.layout import StateLayout
+from estimator.smoothing.consistency import error_state
 
 
 def rts_backward(x_f, P_f, x_p, P_p, Phi, plus=None, minus=None):

@@ -1,6 +1,6 @@
 """InEKF: right-invariant error on SE₂(3), X = Exp(ξ) X̂, left-multiplied update X⁺ = Exp(δ) X̂; delayed fusion.
 
-``Inekf`` is the thin Python owner of the kernel buffers (the math is in inekf_kernels.py). Same
+``Inekf`` is the thin Python owner of the kernel buffers (the math is in inekf/kernels.py). Same
 API shape as ``Eskf``: ``warmup()``, ``imu()``, ``push()``, ``initialise()``, read-only
 ``q_nb``/``v_ned_mps``/``p_ned_m``/``covariance``/``block(name)``, ``counters()``, ``status``.
 It takes the ESKF's ``EskfConfig`` (same noise figures, gates, delays, initial sigmas).
@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import inekf_kernels as K
-from .align import initial_covariance, initial_nominal
-from .eskf import EskfConfig, apply_common_config, variance_limits
-from .layout import Block, StateLayout
-from .params import IV, N_INTS, N_PARAMS, PRM
-from .status import MAX_MEAS_DIM, MEAS, MEAS_DIM, new_status
-from .views import NavStateViews
+from estimator.core.align import initial_covariance, initial_nominal
+from estimator.core.layout import Block, StateLayout
+from estimator.core.params import IV, N_INTS, N_PARAMS, PRM
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, new_status
+from estimator.core.views import NavStateViews
+from estimator.eskf.filter import EskfConfig, apply_common_config, variance_limits
+from estimator.inekf import kernels as K
 
 SUPPORTED = ("gnss_pos", "gnss_vel", "baro", "mag")
 

@@ -1,6 +1,6 @@
 """ESKF: right (body-frame) attitude error, q = q̂ ⊗ Exp(δθ); delayed fusion at sample times.
 
-``Eskf`` is the thin Python owner of the kernel arrays (see eskf_kernels.py for the math). It
+``Eskf`` is the thin Python owner of the kernel arrays (see eskf/kernels.py for the math). It
 validates shapes and dtypes once, calls the compiled kernels, and exposes read-only views of the
 published current-time state. One instance runs in float32 or float64 from the same kernels.
 Every kernel array (``x``, ``P``, ``prm``, the IMU ring, the queue, scratch ...) is a view of one
@@ -21,14 +21,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import eskf_kernels as K
-from .align import initial_covariance, initial_nominal
-from .iekf_kernels import IEKF_MODES
-from .kernel_common import status_words
-from .layout import ESKF_PACK, StateLayout, eskf_layout
-from .params import IV, N_INTS, N_PARAMS, PRM, new_ints
-from .status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, new_status, status_dtype
-from .views import NavStateViews
+from estimator.core.align import initial_covariance, initial_nominal
+from estimator.core.kernel_common import status_words
+from estimator.core.layout import ESKF_PACK, StateLayout, eskf_layout
+from estimator.core.params import IV, N_INTS, N_PARAMS, PRM, new_ints
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, new_status, status_dtype
+from estimator.core.views import NavStateViews
+from estimator.eskf import kernels as K
+from estimator.eskf.iterated_update import IEKF_MODES
 
 DEG = np.pi / 180.0
 
@@ -58,10 +58,10 @@ class EskfConfig:
     baro_noise_m: float = 0.1
     delay_us: int = 150_000                   # fusion horizon behind the newest IMU sample
     cov_decim: int = 10                       # covariance prediction every 10 IMU samples (PX4: 10 ms)
-    # second-order mean terms in the propagation (second_order.py): on by default, it keeps the
-    # 30-seed ANEES inside its 95 % bounds with more margin (issue 4; figures in second_order.py)
+    # second-order mean terms in the propagation (eskf/second_order.py): on by default, it keeps the
+    # 30-seed ANEES inside its 95 % bounds with more margin (issue 4; figures in eskf/second_order.py)
     second_order: bool = True
-    # iterated update of the nonlinear measurements (iekf_kernels.py; ``--filter iekf`` sets it):
+    # iterated update of the nonlinear measurements (eskf/iterated_update.py; ``--filter iekf`` sets it):
     # at most iekf_max_iter steps (1 = the single-step ESKF), stop when max|δ| < iekf_tol,
     # step control "gn", "lm" (Nielsen) or "armijo". Armijo by default: plain Gauss-Newton
     # overshoots on the magnetometer right after alignment (8 seeds of cruise: yaw RMSE p90
@@ -73,7 +73,7 @@ class EskfConfig:
     iekf_mode: str = "armijo"
     iekf_lm_tau: float = 1e-3
     max_imu_dt_us: int = 50_000
-    # aiding control (aid_control.py, as EKF2): after this long of GNSS gate rejections the position
+    # aiding control (eskf/aid_control.py, as EKF2): after this long of GNSS gate rejections the position
     # and velocity are reset to the fix; after this long of magnetometer rejections its fusion falls
     # back (3-D → heading → none). ≤ 0 turns the control off.
     gnss_reset_timeout_s: float = 5.0
@@ -192,7 +192,7 @@ class Eskf(NavStateViews):
         if not (int(c.iekf_max_iter) >= 1 and c.iekf_tol >= 0.0 and c.iekf_lm_tau > 0.0):
             raise ValueError("iekf_max_iter must be ≥ 1, iekf_tol ≥ 0 and iekf_lm_tau > 0")
         p[PRM["iterated"]] = 1.0 if c.iterated else 0.0
-        self._iterated = 1 if c.iterated else None     # compiles the iterated update in (eskf_kernels)
+        self._iterated = 1 if c.iterated else None     # compiles the iterated update in (eskf.kernels)
         p[PRM["iekf_max_iter"]] = int(c.iekf_max_iter)
         p[PRM["iekf_tol"]] = c.iekf_tol
         p[PRM["iekf_mode"]] = IEKF_MODES[c.iekf_mode]

@@ -7,7 +7,7 @@ change filter state by accident; they follow the filter as it runs (no copies).
 
 from __future__ import annotations
 
-from .params import INT_NAMES, IV
+from estimator.core.params import INT_NAMES, IV
 
 
 class NavStateViews:

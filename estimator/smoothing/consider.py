@@ -21,7 +21,7 @@ Compiled (``@njit(cache=True)``), allocation-free given the work arrays; dtype-g
 import numpy as np
 from numba import njit
 
-from .update import cholesky_inplace, cholesky_solve
+from estimator.core.update import cholesky_inplace, cholesky_solve
 
 
 @njit(cache=True)

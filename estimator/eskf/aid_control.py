@@ -34,13 +34,8 @@ Every function is allocation-free and dtype-generic (float32 / float64 from the 
 import numpy as np
 from numba import njit
 
-from .iekf_kernels import inject
-from .layout import BLK_COMP, BLK_GNSSB, BLK_POS, BLK_VEL
-from .models.gnss_pos import gnss_pos_model
-from .models.gnss_vel import gnss_vel_model
-from .models.heading import mag_heading_model
-from .models.mag import mag_model
-from .params import (
+from estimator.core.layout import BLK_COMP, BLK_GNSSB, BLK_POS, BLK_VEL
+from estimator.core.params import (
     IV_GNSS_RESET_TO,
     IV_MAG_FAULT_TO,
     IV_MAG_MODE,
@@ -55,16 +50,21 @@ from .params import (
     IV_T_VEL_AID,
     PRM_MAG_N,
 )
-from .status import FUSE_OK, FUSE_REJECT_GATE, MEAS_GNSS_POS, MEAS_GNSS_VEL, MEAS_HEADING, MEAS_MAG
-from .update import cholesky_inplace, innovation_cov, innovation_nis, kalman_update
+from estimator.core.status import FUSE_OK, FUSE_REJECT_GATE, MEAS_GNSS_POS, MEAS_GNSS_VEL, MEAS_HEADING, MEAS_MAG
+from estimator.core.update import cholesky_inplace, innovation_cov, innovation_nis, kalman_update
+from estimator.eskf.iterated_update import inject
+from estimator.models.gnss_pos import gnss_pos_model
+from estimator.models.gnss_vel import gnss_vel_model
+from estimator.models.heading import mag_heading_model
+from estimator.models.mag import mag_model
 
 MAG_3D, MAG_HDG, MAG_OFF = 0, 1, 2
 MAG_MODES = ("3d", "heading", "off")
 FUSE_SKIPPED_MAG_OFF = -2      # fusion code of a sample not fused because the magnetometer is off
 
-# Compile time: the functions below are inlined into their one compiled caller (eskf_kernels
+# Compile time: the functions below are inlined into their one compiled caller (eskf.kernels
 # _fuse_controlled), except mag_fallback_fuse, which is compiled once on its own (see the note
-# above eskf_kernels.work_shape).
+# above eskf.kernels.work_shape).
 
 
 @njit(cache=True, inline="always")

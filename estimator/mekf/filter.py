@@ -1,7 +1,7 @@
 """MEKF: right (body-frame) attitude error, q = q̂ ⊗ Exp(δθ); attitude + gyro bias AHRS, 6 states
 (9 with ``MekfConfig(accel_bias=True)``: + accelerometer bias).
 
-``Mekf`` is the thin Python owner of the kernel arrays (mekf_kernels.py has the math and the
+``Mekf`` is the thin Python owner of the kernel arrays (mekf/kernels.py has the math and the
 design notes: tilt from velocity differences, or from the accelerometer with kinematic
 compensation and a norm gate; 3-D mag and heading; delayed fusion against a ring of
 gyro-propagated attitudes). It validates shapes and dtypes once, calls the compiled kernels, and
@@ -25,15 +25,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from . import mekf_kernels as K
-from .align import euler_to_quat_np, heading_from_mag, tilt_from_accel
-from .layout import StateLayout, mekf_layout
-from .params import IV, MEKF_INT_NAMES, MIV, MPRM, N_MEKF_INTS, N_MEKF_PARAMS
-from .status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS
+from estimator.core.align import euler_to_quat_np, heading_from_mag, tilt_from_accel
+from estimator.core.layout import StateLayout, mekf_layout
+from estimator.core.params import IV, MEKF_INT_NAMES, MIV, MPRM, N_MEKF_INTS, N_MEKF_PARAMS
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS
+from estimator.mekf import kernels as K
 
 DEG = np.pi / 180.0
 MEKF_KINDS = ("mag", "heading", "gravity")
-# shared int slots the MEKF does not use (it has no aiding control: aid_control.py)
+# shared int slots the MEKF does not use (it has no aiding control: eskf/aid_control.py)
 _ESKF_ONLY = ("n_imu_overflow", "n_cov_predict", "n_pos_reset", "n_vel_reset", "n_mag_heading", "n_mag_off",
               "n_mag_3d")
 
@@ -112,7 +112,7 @@ class Mekf:
         mrows = {"P": n, "hist_q": H, "mq_z": Q, "mq_r": Q, "wm": K.work_rows(n), "hist_a": H}
         ilen = {"lay": L.lay.shape[0], "iv": N_MEKF_INTS, "hist_t": H, "mq_t": Q, "mq_k": Q,
                 "hcols": K.MAX_HCOLS}
-        # every kernel array is a view of three buffers (see mekf_kernels: argument unboxing
+        # every kernel array is a view of three buffers (see mekf.kernels: argument unboxing
         # dominates a per-sample call from Python otherwise)
         self._fb, self._fm, self._ib, v = K.pack(dtype, flen, mrows, ilen, n, len(MEAS_KINDS))
         self.x, self.P, self.prm, self.acc = v["x"], v["P"], v["prm"], v["acc"]
@@ -175,7 +175,7 @@ class Mekf:
 
         Consecutive fixes give the kinematic acceleration over the interval between them, which is
         fused, at the second fix's sample time, against the accelerometer integrated over the same
-        interval (mekf_kernels.mekf_velocity_fix): the tilt reference of a turning, accelerating
+        interval (mekf.kernels.mekf_velocity_fix): the tilt reference of a turning, accelerating
         vehicle. While fixes keep coming, the uncompensated window-mean tilt updates are not made.
         Returns the fusion's FUSE_* code (≥ 0), −2 if the fix only started an interval, −3 if it fell
         inside the current one (shorter than ``vel_window_us``), −1 refused.

@@ -1,0 +1,1 @@
+"""The right-invariant EKF on SE2(3)."""

@@ -1,0 +1,1 @@
+"""The attitude-only multiplicative EKF (AHRS)."""

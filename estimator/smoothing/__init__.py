@@ -1,0 +1,1 @@
+"""Post-flight smoothing and consistency: the logged history, RTS, NEES/NIS, consider analysis."""
