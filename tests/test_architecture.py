@@ -152,3 +152,37 @@ def test_kernels_cache_into_the_keyed_folder_unless_numba_cache_dir_is_set(tmp_p
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=ROOT,
                          check=True).stdout.split()
     assert out[0] == str(tmp_path)
+
+
+# issue 13: no god functions in the plain-Python layers (compiled kernels are exempt)
+GOD_FUNCTION_LINES = 120
+PLAIN_PYTHON_PACKAGES = ("hil", "firmware_sim", "tools", "links")
+
+
+def _long_functions(path: Path, limit: int) -> list[str]:
+    import ast
+
+    tree = ast.parse(path.read_text(), filename=str(path))
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+            n_lines = node.end_lineno - node.lineno + 1
+            compiled = any("jit" in ast.unparse(d) for d in node.decorator_list)
+            if n_lines > limit and not compiled:
+                where = path.relative_to(ROOT) if path.is_relative_to(ROOT) else path
+                out.append(f"{where}:{node.lineno} {node.name} ({n_lines} lines)")
+    return out
+
+
+def test_no_plain_python_function_is_over_120_lines():
+    found = [f for pkg in PLAIN_PYTHON_PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))
+             for f in _long_functions(p, GOD_FUNCTION_LINES)]
+    assert not found, "split these functions:\n" + "\n".join(found)
+
+
+def test_the_long_function_finder_finds_one(tmp_path):
+    body = "\n".join(f"    x{i} = {i}" for i in range(GOD_FUNCTION_LINES))
+    src = tmp_path / "god.py"
+    src.write_text(f"def god():\n{body}\n\n\n@njit(cache=True)\ndef kernel():\n{body}\n")
+    found = _long_functions(src, GOD_FUNCTION_LINES)
+    assert len(found) == 1 and " god " in found[0]
