@@ -71,13 +71,9 @@ class EstimatorTask:
         self.filter = make_filter(filter_name, dtype, cfg)
         self.filter_name = filter_name
         self.attitude_only = filter_name in ATTITUDE_ONLY
-        # a filter without hard-iron states (the MEKF AHRS, the 15-state ESKF) must treat the
-        # uncalibrated hard iron as noise: with R = σ_noise² alone its innovations are ~4× too large
-        # (eskf15 on cruise: mean NIS 14.8 for dof 3) and the gate and the attitude fight over it
-        self.mag_var = cfg.mag_noise_gauss ** 2 + (0.0 if self.filter.layout.has("mag_bias")
-                                                  else cfg.sigma0_mag_bias_gauss ** 2)
-        # ... and as a heading error: σ_ψ = √mag_var / B_horizontal (rad)
-        self.heading_var = self.mag_var / (cfg.mag_ned_gauss[0] ** 2 + cfg.mag_ned_gauss[1] ** 2)
+        self._cfg = cfg
+        self.set_mag_noise(cfg.mag_noise_gauss)
+        self.set_baro_noise(cfg.baro_noise_m)
         self._t_mag_us = None
         self.gnss_white_fraction = (1.0 - gnss_gm_fraction) if self.filter.layout.has("gnss_bias") else 1.0
         self.align_samples = align_samples
@@ -115,6 +111,23 @@ class EstimatorTask:
             iq, iv, ip, ibg, da, dp = self._snap_ix
             nav_snapshot(np.zeros_like(f.xo), np.zeros_like(f.P), iq, iv, ip, ibg, da, dp, np.zeros(3),
                          empty_snapshot())
+
+    def set_mag_noise(self, sigma_gauss: float) -> None:
+        """Magnetometer noise, 1-σ per axis (gauss); also live, from the ground station (EKF_MAG_NOISE)."""
+        cfg = self._cfg
+        self.mag_noise_gauss = sigma_gauss
+        # a filter without hard-iron states (the MEKF AHRS, the 15-state ESKF) must treat the
+        # uncalibrated hard iron as noise: with R = σ_noise² alone its innovations are ~4× too large
+        # (eskf15 on cruise: mean NIS 14.8 for dof 3) and the gate and the attitude fight over it
+        self.mag_var = sigma_gauss ** 2 + (0.0 if self.filter.layout.has("mag_bias")
+                                           else cfg.sigma0_mag_bias_gauss ** 2)
+        # ... and as a heading error: σ_ψ = √mag_var / B_horizontal (rad)
+        self.heading_var = self.mag_var / (cfg.mag_ned_gauss[0] ** 2 + cfg.mag_ned_gauss[1] ** 2)
+
+    def set_baro_noise(self, sigma_m: float) -> None:
+        """Baro height noise, 1-σ (m); also live, from the ground station (EKF_BARO_NOISE)."""
+        self.baro_noise_m = sigma_m
+        self.baro_var = sigma_m ** 2
 
     @property
     def aligned(self) -> bool:
@@ -181,8 +194,7 @@ class EstimatorTask:
         if not self.filter.initialised:
             self._baro_last_m = h_amsl_m
             return
-        var = self.filter.cfg.baro_noise_m ** 2
-        self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (var,))
+        self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (self.baro_var,))
 
     def on_gnss(self, g) -> None:
         if not self.sensors["gnss"].put(g.t_us, g.p_ned_m, g.v_ned_mps):

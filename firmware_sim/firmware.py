@@ -28,6 +28,7 @@ The 1 kHz path is kept lean: task bodies are methods, but what they call per tic
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,12 +51,11 @@ from .mav_params import ParamTable, specs_for, write_param_file
 from .scheduler import Scheduler
 from .state_log import StateLog
 from .telemetry import TelemetryTask
+from .tuning import Tuning, resolve
 
 __all__ = ["SNAP", "SNAP_LEN", "Firmware", "FirmwareConfig"]
 
 TICK_US = 1000
-MIN_DELAY_US = 150_000          # the fusion horizon's delay: at least this ...
-DELAY_MARGIN_US = 30_000        # ... and the GNSS latency plus this margin
 STATE_LOG_FILTERS = ("eskf", "eskf15", "iekf", "ukfm")   # filters with an x, P for NEES (StateLog)
 INPUT_LOG_FILTERS = ("eskf", "eskf15")                   # filters the RTS replay (tools/smooth.py) can replay
 
@@ -65,17 +65,19 @@ class FirmwareConfig:
     """What the firmware is told: filter, numeric type, home, tuning inputs, outputs and their settings.
 
     ``home`` is (lat°, lon°, alt m above the ellipsoid), the NED origin. ``mag_ned_gauss`` is the world
-    magnetic field at home (NED, gauss), ``gnss_latency_us`` the receiver latency the firmware assumes
-    (it sets the delayed horizon), ``gnss_gm_fraction`` the Gauss-Markov share of the GNSS position
-    variance. ``estimator`` overrides the whole estimator configuration (then the two are unused).
+    magnetic field at home (NED, gauss). ``sensor_profile`` is the vehicle's hardware declaration (a
+    sensor-profile dict, hil/profiles format: the declared parts' datasheet figures; None: no parts
+    declared, firmware defaults), ``tuning_layers`` the ``[firmware]`` overrides as ``(origin, table)``
+    pairs applied in order (firmware_sim/tuning.py; ``params`` come after them). ``estimator``
+    replaces the whole estimator configuration (a test's; then the tuning sets only the GNSS figures).
     """
 
     home: tuple[float, float, float]
     mag_ned_gauss: tuple[float, float, float]
     filter: str = "eskf"
     dtype: str = "float64"
-    gnss_latency_us: int = 0
-    gnss_gm_fraction: float = 0.8
+    sensor_profile: dict | None = None
+    tuning_layers: tuple = ()
     estimator: EskfConfig | None = None
     mavlink_out: str | None = None          # URL (None: no socket; the tlog is still written)
     tlog_path: Path | None = None
@@ -92,19 +94,25 @@ class FirmwareConfig:
     sensor_nominal_latency_us: int = 0      # stamps messages without a sample time: reception − this
     mav_type: int = MAV_TYPE_FIXED_WING     # the airframe's MAV_TYPE (HEARTBEAT, land-detector preset)
 
-    def estimator_config(self) -> EskfConfig:
+    def tuning(self) -> Tuning:
+        """The parameters in effect at start, with their origins (before ``params``)."""
+        return resolve(self.sensor_profile, self.tuning_layers, float(self.home[2]))
+
+    def estimator_config(self, tuning: Tuning | None = None) -> EskfConfig:
         if self.estimator is not None:
             return self.estimator
-        return EskfConfig(mag_ned_gauss=tuple(self.mag_ned_gauss),
-                          delay_us=max(MIN_DELAY_US, self.gnss_latency_us + DELAY_MARGIN_US))
+        return (tuning or self.tuning()).eskf_config(self.mag_ned_gauss)
 
 
 class Firmware:
     def __init__(self, cfg: FirmwareConfig, imu_rx, sensor_rx):
         self.cfg = cfg
         self.home = home = tuple(cfg.home)
-        self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(),
-                                       gnss_gm_fraction=cfg.gnss_gm_fraction)
+        self.tuning = tuning = cfg.tuning()
+        self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(tuning),
+                                       gnss_gm_fraction=tuning.values["gnss_gm_fraction"])
+        self._gnss_delay_ms = tuning.values["gnss_delay_ms"]
+        self._fix_offset_us = tuning.fix_offset_us()     # 0 unless the GNSS delay is mistuned
         est.warmup()
         self.imu_drv = Driver(imu_rx)      # IMU samples carry their sample time on every link
         self.mav = mav = MavlinkOut(cfg.mavlink_out, cfg.tlog_path, signing_key=cfg.mavlink_key,
@@ -112,7 +120,7 @@ class Firmware:
         self.health = health = Health()
         self.tele = tele = TelemetryTask(est, mav, health, home)
         # ground-station side: parameters over the live tunables array, inbound on the telemetry socket
-        self.params = ParamTable(est.filter.prm, specs_for(cfg.filter))
+        self.params = ParamTable(est.filter.prm, specs_for(cfg.filter), self._live_tunables())
         if cfg.params:
             self.params.apply(cfg.params)
         self.gcs = Gcs(mav, MavlinkIn(mav), tele, self.params, health)
@@ -122,7 +130,7 @@ class Firmware:
         # MagneticFieldStrength2 and StaticPressure carry no timestamp: stamp them at reception minus
         # the link's nominal latency, as ArduPilot does (the residual timing error is simulated too)
         self.sensor_drv = SensorDriver(
-            sensor_rx, home, on_mag=est.on_mag, on_baro=est.on_baro, on_gnss=est.on_gnss, on_fix=tele.on_gnss_fix,
+            sensor_rx, home, on_mag=est.on_mag, on_baro=est.on_baro, on_gnss=self._on_gnss, on_fix=tele.on_gnss_fix,
             delivered=probe.delivered, now=sched.emulated_now_us,
             fix_time=self._filter_time_us if cfg.gnss_fuse_at_arrival else None,
             nominal_latency_us=cfg.sensor_nominal_latency_us)
@@ -161,6 +169,28 @@ class Firmware:
         budgets_us = cfg.budgets.tasks_us if cfg.budgets is not None else {}
         for task in sched.tasks:
             task.budget_us = budgets_us.get(task.name, task.budget_us)
+
+    # ---------------------------------------------------------------- tuning
+    def _live_tunables(self) -> dict:
+        """The firmware's own MAVLink tunables (mav_params.FIRMWARE_SPECS): slot -> (get, set)."""
+        est = self.est
+        return {"gnss_delay_ms": (lambda: self._gnss_delay_ms, self._set_gnss_delay_ms),
+                "mag_noise_gauss": (lambda: est.mag_noise_gauss, est.set_mag_noise),
+                "baro_noise_m": (lambda: est.baro_noise_m, est.set_baro_noise)}
+
+    def _set_gnss_delay_ms(self, ms: float) -> None:
+        """A new GNSS delay shifts the fixes' stamps from now on (the horizon keeps its start size)."""
+        self._gnss_delay_ms = ms
+        self._fix_offset_us = self.tuning.fix_offset_us(ms)
+
+    def _on_gnss(self, g) -> None:
+        """A fix to the estimator at its assumed sample time: the stamp + declared latency − GNSS delay."""
+        off = self._fix_offset_us
+        self.est.on_gnss(g if not off else dataclasses.replace(g, t_us=g.t_us + off))
+
+    def firmware_params(self) -> dict:
+        """report.json ``firmware_params``: every parameter in effect, its unit and origin (tuning.py)."""
+        return self.tuning.report(self.params.values(), self.params.origins)
 
     # ---------------------------------------------------------------- tasks
     def drivers_task(self, t_us: int) -> None:
@@ -277,6 +307,7 @@ class Firmware:
                           "gcs": gcs.report(), "streams_sent": dict(tele.sent), "rates_hz": tele.rates_hz(),
                           "params": self.params.values()},
             "numeric": dict(self.est.numeric),
+            "firmware_params": self.firmware_params(),
             "health": self.health.report(),
             "latency_ms": probe.report_ms(),
             "frame": sched.frame_report(),

@@ -11,6 +11,11 @@ Conventions
     * Names have at most 16 characters (MAVLink ``param_id``), upper case, ``EKF_`` prefix.
     * The table is per filter: the MEKF adds its own gates. A tunable the chosen filter does not read
       (e.g. ``EKF_MAG_B_RW`` for ``eskf15``) is still listed; setting it has no effect on that filter.
+    * ``FIRMWARE_SPECS`` are the firmware's own tunables, not slots of ``prm`` (``EKF_GPS_DELAY``,
+      ``EKF_MAG_NOISE``, ``EKF_BARO_NOISE``): ``ParamTable`` reads and writes them through the ``live``
+      getter/setter pairs the firmware gives it (firmware_sim/firmware.py).
+    * ``ParamTable.origins`` records, per name, the last source that set it: ``params file`` (``apply``)
+      or ``ground station`` (``set``); report.json ``firmware_params`` shows it (firmware_sim/tuning.py).
 
 Parameter files
     ``read_param_file`` accepts, one parameter per line (``#`` starts a comment, blank lines skipped):
@@ -63,14 +68,23 @@ MEKF_SPECS = (
     ParamSpec("EKF_HDG_GATE", "gate_heading", 1.0, 100.0, "sigma", "magnetic heading innovation gate"),
     ParamSpec("EKF_GRAV_GATE", "gate_gravity", 1.0, 100.0, "sigma", "accelerometer tilt innovation gate"),
 )
-for _s in SPECS + MEKF_SPECS:  # checked at import: a bad table is a programming error
+# the firmware's own tunables (slot: the firmware_sim.tuning key), read and written through ParamTable's ``live``
+FIRMWARE_SPECS = (
+    ParamSpec("EKF_GPS_DELAY", "gnss_delay_ms", 0.0, 500.0, "ms",
+              "GNSS receiver delay: a fix is fused at its output time minus this"),
+    ParamSpec("EKF_MAG_NOISE", "mag_noise_gauss", 1e-5, 1.0, "gauss", "magnetometer noise, 1-sigma per axis"),
+    ParamSpec("EKF_BARO_NOISE", "baro_noise_m", 1e-3, 100.0, "m", "baro height noise, 1-sigma"),
+)
+FIRMWARE_SLOTS = tuple(s.slot for s in FIRMWARE_SPECS)
+for _s in SPECS + MEKF_SPECS + FIRMWARE_SPECS:  # checked at import: a bad table is a programming error
     assert len(_s.name) <= NAME_MAX and _s.name.isupper() and _s.min < _s.max, _s
-    assert _s.slot in (PARAM_NAMES if _s in SPECS else MEKF_PARAM_NAMES), _s
+    if _s not in FIRMWARE_SPECS:
+        assert _s.slot in (PARAM_NAMES if _s in SPECS else MEKF_PARAM_NAMES), _s
 
 
 def specs_for(filter_name: str) -> tuple[ParamSpec, ...]:
     """The parameter table of a filter (``eskf``, ``eskf15``, ``inekf``, ``mekf``)."""
-    return SPECS + MEKF_SPECS if filter_name == "mekf" else SPECS
+    return SPECS + FIRMWARE_SPECS + (MEKF_SPECS if filter_name == "mekf" else ())
 
 
 def f32(x: float) -> float:
@@ -86,16 +100,23 @@ class ParamError(ValueError):
 
 
 class ParamTable:
-    """The live parameter set over a filter's ``prm`` array (written in place)."""
+    """The live parameter set over a filter's ``prm`` array (written in place) and the firmware's own
+    tunables (``live``: {slot: (get() -> float, set(float))} for the ``FIRMWARE_SPECS`` in ``specs``)."""
 
-    def __init__(self, prm, specs: tuple[ParamSpec, ...]):
+    def __init__(self, prm, specs: tuple[ParamSpec, ...], live: dict | None = None):
         self.prm = prm
         self.specs = specs
         index = MPRM if len(prm) == len(MEKF_PARAM_NAMES) else PRM
-        self._slot = [index[s.slot] for s in specs]
+        live = live or {}
+        missing = [s.name for s in specs if s.slot in FIRMWARE_SLOTS and s.slot not in live]
+        if missing:
+            raise ValueError(f"ParamTable: no live getter/setter for {', '.join(missing)}")
+        self._live = [live.get(s.slot) if s.slot in FIRMWARE_SLOTS else None for s in specs]
+        self._slot = [-1 if self._live[i] is not None else index[s.slot] for i, s in enumerate(specs)]
         self._by_name = {s.name: i for i, s in enumerate(specs)}
         self.n_set = 0
         self.n_rejected = 0
+        self.origins: dict[str, str] = {}      # name -> "params file" | "ground station": the last that set it
 
     def __len__(self) -> int:
         return len(self.specs)
@@ -104,7 +125,15 @@ class ParamTable:
         return self._by_name.get(name)
 
     def value(self, i: int) -> float:
-        return float(self.prm[self._slot[i]])
+        lv = self._live[i]
+        return float(lv[0]() if lv is not None else self.prm[self._slot[i]])
+
+    def _write(self, i: int, v: float) -> None:
+        lv = self._live[i]
+        if lv is not None:
+            lv[1](v)
+        else:
+            self.prm[self._slot[i]] = v
 
     def values(self) -> dict[str, float]:
         return {s.name: self.value(i) for i, s in enumerate(self.specs)}
@@ -130,15 +159,17 @@ class ParamTable:
         except ParamError:
             self.n_rejected += 1
             raise
-        self.prm[self._slot[i]] = v
+        self._write(i, v)
         self.n_set += 1
+        self.origins[name] = "ground station"
         return self.value(i)
 
-    def apply(self, values: dict[str, float]) -> None:
+    def apply(self, values: dict[str, float], origin: str = "params file") -> None:
         """Set several parameters (from a file); all are checked before any is applied."""
         checked = [self.check(n, v) for n, v in values.items()]
         for i, v in checked:
-            self.prm[self._slot[i]] = v
+            self._write(i, v)
+            self.origins[self.specs[i].name] = origin
 
 
 class ParamFileError(ValueError):

@@ -30,6 +30,7 @@ import numpy as np
 from pygeomag import GeoMag
 
 from firmware_sim.firmware import Firmware, FirmwareConfig
+from firmware_sim.tuning import TuningError, check_table
 from links.hil_mapping import MAPPINGS, build_links, channel_from_table
 from links.mavlink_out import MAV_TYPE_FIXED_WING, MAV_TYPE_QUADROTOR
 
@@ -79,6 +80,7 @@ class RunConfig:
     stop: object = None                    # callable() -> bool, asked once per block: True ends the run early
     record_sensors: Path | None = None     # write what reached the firmware's ports here (hil/sensor_stream.py)
     sensors: object = None                 # hil.sensor_stream.SensorStream: replay it instead of plant + links
+    firmware_overrides: dict | None = None  # extra [firmware] keys on top of the scenario's (origin "override")
 
 
 @dataclass
@@ -107,6 +109,7 @@ class RunResult:
     truth_source: str = "plant"                       # "simulator": truth rows from an external simulator
     nees_note: str | None = None                      # why there is no NEES (simulator truth)
     source: dict = field(default_factory=lambda: {"kind": "plant"})   # or the replayed sensor stream's description
+    firmware_params: dict = field(default_factory=dict)   # {name: {value, unit, origin}} in effect (tuning.py)
 
 
 def world_field_ned_gauss(lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
@@ -188,9 +191,7 @@ def _build_after_plant(cfg: RunConfig, sc: dict, home: tuple, plant, plant_mode:
     undo.callback(lk.close)
 
     # ---- firmware: knows the links' receive ports, never the plant ----
-    inputs = {"home": list(home), "mag_ned_gauss": [float(x) for x in m_ned],
-              "gnss_latency_us": int(sensors.gnss.latency_us),
-              "gnss_gm_fraction": float(profile["gnss"]["gm_variance_fraction"]),
+    inputs = {"home": list(home), "mag_ned_gauss": [float(x) for x in m_ned], "sensor_profile": profile,
               "sensor_nominal_latency_us": int(lk.sensor_nominal_latency_us),
               "mav_type": VEHICLE_MAV_TYPE[sc["vehicle"]]}
     srec = StreamRecorder(lk.imu_rx, lk.sensor_rx, sensors) if cfg.record_sensors is not None else None
@@ -200,11 +201,11 @@ def _build_after_plant(cfg: RunConfig, sc: dict, home: tuple, plant, plant_mode:
 
 
 def _firmware(cfg: RunConfig, inputs: dict, imu_rx, sensor_rx) -> Firmware:
-    """The firmware on two receive ports; ``inputs``: what the harness derived for it (home, world field,
-    GNSS latency and Gauss-Markov share, the links' nominal latency, MAV_TYPE), recorded in a sensor stream."""
+    """The firmware on two receive ports; ``inputs``: what the harness derived for it (home, world field, the
+    vehicle's declared parts, the links' nominal latency, MAV_TYPE), recorded in a sensor stream."""
     return Firmware(FirmwareConfig(
         home=tuple(inputs["home"]), filter=cfg.filter, dtype=cfg.dtype, mag_ned_gauss=tuple(inputs["mag_ned_gauss"]),
-        gnss_latency_us=inputs["gnss_latency_us"], gnss_gm_fraction=inputs["gnss_gm_fraction"],
+        sensor_profile=inputs["sensor_profile"], tuning_layers=_tuning_layers(cfg),
         mavlink_out=cfg.mavlink_out, tlog_path=Path(cfg.out_dir) / "telemetry.tlog" if cfg.out_dir else None,
         mavlink_key=cfg.mavlink_key, params=cfg.params, zenoh_listen=cfg.zenoh_listen,
         zenoh_connect=cfg.zenoh_connect, zenoh_vehicle=cfg.zenoh_vehicle, zenoh_fallback=cfg.zenoh_fallback,
@@ -212,6 +213,18 @@ def _firmware(cfg: RunConfig, inputs: dict, imu_rx, sensor_rx) -> Firmware:
         gnss_fuse_at_arrival=cfg.gnss_fuse_at_arrival, sensor_nominal_latency_us=inputs["sensor_nominal_latency_us"],
         mav_type=inputs["mav_type"]),
         imu_rx, sensor_rx)
+
+
+def _tuning_layers(cfg: RunConfig) -> tuple:
+    """The [firmware] overrides of the run, in order: the scenario's table, then ``firmware_overrides``."""
+    layers = (("scenario", cfg.scenario.get("firmware") or {}), ("override", cfg.firmware_overrides or {}))
+    for origin, table in layers:
+        try:
+            check_table(table, cfg.scenario.get("_path", cfg.scenario["name"]) if origin == "scenario"
+                        else "firmware_overrides")
+        except TuningError as e:
+            raise ScenarioError(str(e)) from None
+    return tuple((origin, dict(table)) for origin, table in layers if table)
 
 
 def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
@@ -375,7 +388,8 @@ def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: fl
                           "state_log": rows["state_log"], "error_truth": rows["error_truth"],
                           "input_log": rows["input_log"], "filter_cfg": raw["filter_cfg"],
                           "filter_prm": raw["filter_prm"]},
-                     truth_source=rows["truth_source"], nees_note=rows["nees_note"], source=_source(rig))
+                     truth_source=rows["truth_source"], nees_note=rows["nees_note"], source=_source(rig),
+                     firmware_params=fwr["firmware_params"])
 
 
 def _source(rig: _Rig) -> dict:

@@ -1,4 +1,5 @@
-"""Scenario files (TOML): vehicle, duration, home, initial state, manoeuvres, sensor profile, seed.
+"""Scenario files (TOML): vehicle, duration, home, initial state, manoeuvres, sensor profile, seed, and
+the ``[firmware]`` table that overrides the firmware's datasheet-derived parameters (firmware_sim/tuning.py).
 
 ``load_scenario(name_or_path)`` finds a built-in scenario by name in ``hil/scenarios/`` or reads
 a file, and validates every key: an unknown key, a wrong type or an out-of-range value raises
@@ -9,6 +10,8 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
+
+from firmware_sim.tuning import TUNABLES
 
 SCENARIO_DIR = Path(__file__).parent / "scenarios"
 
@@ -50,6 +53,8 @@ SCHEMA = {
                       "bandwidth_bps": (_NUM, 0.0, 1e10), "overhead_bytes": (int, 0, 1000)}},
     "wind": {"north_mps": (_NUM, -40.0, 40.0), "east_mps": (_NUM, -40.0, 40.0), "down_mps": (_NUM, -10.0, 10.0),
              "turbulence": (str, None, None)},
+    # the firmware's parameters over the ones it derives from the declared parts (firmware_sim/tuning.py)
+    "firmware": {t.key: (_NUM, t.lo, t.hi) for t in TUNABLES},
 }
 REQUIRED = ("name", "vehicle", "duration_s", "home", "initial")
 VEHICLES = ("c172x", "F450", "static")

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import fields
 
+from firmware_sim import tuning as _tuning
 from links.channel import JITTER_KINDS, ChannelConfig
 from links.hil_mapping import MAPPINGS
 
@@ -41,6 +42,9 @@ TABLE_NOTES = {
     "links.hil": "the seeded channel of the hil mapping (links/channel.py ChannelConfig); hil mapping only",
     "wind": "steady wind in the home NED frame plus Dryden turbulence (c172x and F450; the static plant has none)",
     "fault[]": "sensor faults by time window (hil/faults.py): see the fault kinds",
+    "firmware": "the firmware's parameters over the ones it derives from the declared parts' datasheets "
+                "(firmware_sim/tuning.py; report.json `firmware_params` shows each value in effect and its origin; "
+                "the MAVLink and PX4 names are in the README)",
 }
 
 # key path -> (unit, default when left out, meaning). "required": the validator rejects a scenario without it.
@@ -109,6 +113,19 @@ _TOP = {
                                       "3) or moderate (30 ft/s, severity 4)"),
 }
 
+
+def _firmware_notes() -> dict:
+    """``firmware.<key>`` -> (unit, default, meaning), from the firmware's own table (firmware_sim/tuning.py)."""
+    defaults = _tuning.resolve(None).values
+    datasheet = set(_tuning.resolve(_sensors.load_profile("default")).origins.items())
+    out = {}
+    for t in _tuning.TUNABLES:
+        default = "datasheet" if (t.key, "datasheet") in datasheet else _fmt_default(float(defaults[t.key]))
+        mav = f" (MAVLink `{t.mav}`)" if t.mav else ""
+        out[f"firmware.{t.key}"] = (t.unit, default, t.doc + mav)
+    return out
+
+
 #: string keys with a closed set of values (the validator checks each set)
 ENUMS = {"vehicle": _scenario.VEHICLES, "links.mapping": MAPPINGS, "links.hil.jitter": JITTER_KINDS,
          "wind.turbulence": TURBULENCE_LEVELS}
@@ -120,6 +137,9 @@ def _channel_defaults() -> dict:
 
 def _fmt_default(v) -> str:
     return f'"{v}"' if isinstance(v, str) else f"{v:g}" if isinstance(v, float) else str(v)
+
+
+_TOP.update(_firmware_notes())
 
 
 def _walk(schema: dict, prefix: str):

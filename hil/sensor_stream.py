@@ -12,9 +12,9 @@ Keys (µs are integer simulation time):
 * ``format`` ("kfsitl-sensor-stream"), ``version`` (int, ``VERSION``);
 * ``scenario_name``, ``scenario_json`` (the scenario dict as JSON text), ``seed``, ``links_mapping``,
   ``duration_s``, ``tick_us``, ``recorded_filter``;
-* ``firmware_json``: the firmware's inputs the harness derived from the simulator (home, world field,
-  GNSS latency and Gauss-Markov share, the links' nominal latency, MAV_TYPE), ``links_json``: the
-  recording run's link report;
+* ``firmware_json``: the firmware's inputs the harness derived (home, world field, the vehicle's declared
+  parts as a sensor-profile dict, the links' nominal latency, MAV_TYPE; the ``[firmware]`` overrides come
+  from the scenario and the replaying run), ``links_json``: the recording run's link report;
 * per port P in ``imu``, ``sensors`` (one entry per message, in the order the port returned them):
   ``port/P/tick_us`` (the tick whose receive returned it), ``port/P/arrival_us`` (its ``last_arrival_us``
   value), ``port/P/kind`` (index into ``KINDS``), ``port/P/row`` (its row in that kind's table);
@@ -39,7 +39,7 @@ from links.messages import BaroSample, GnssFix, ImuSample, MagSample
 from .error_truth import ErrorTruthLog, RecordedErrorTruth
 
 FORMAT = "kfsitl-sensor-stream"
-VERSION = 1
+VERSION = 2            # 2: the firmware's inputs carry the declared parts (sensor_profile), not its GNSS figures
 PORTS = ("imu", "sensors")
 # kind name → (record type, ((field, dtype, per-message shape), ...)) in the record's field order
 KINDS = {

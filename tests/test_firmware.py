@@ -65,7 +65,7 @@ def test_firmware_aligns_and_publishes_attitude_from_hand_made_messages(tmp_path
     tlog = tmp_path / "telemetry.tlog"
     imu = DirectLink("imu")
     can = DroneCanLink("can", rng=np.random.default_rng(0))
-    cfg = FirmwareConfig(home=HOME, filter=filter_name, mag_ned_gauss=M_NED_GAUSS, gnss_latency_us=100_000,
+    cfg = FirmwareConfig(home=HOME, filter=filter_name, mag_ned_gauss=M_NED_GAUSS,
                          tlog_path=tlog, sensor_nominal_latency_us=200)
     fw = Firmware(cfg, imu, can)
     assert not fw.initialised

@@ -180,6 +180,7 @@ def build_report(res, seed_source: str = "default", interrupted: bool = False) -
     rep["links"] = res.links
     rep["telemetry"] = res.telemetry
     rep["numeric"] = res.numeric
+    rep["firmware_params"] = res.firmware_params
     rep["health"] = res.health
     rep["warnings"] = run_warnings(rep)
     return rep
