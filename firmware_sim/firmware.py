@@ -96,7 +96,8 @@ class FirmwareConfig:
 
     def tuning(self) -> Tuning:
         """The parameters in effect at start, with their origins (before ``params``)."""
-        return resolve(self.sensor_profile, self.tuning_layers, float(self.home[2]))
+        return resolve(self.sensor_profile, self.tuning_layers, float(self.home[2]),
+                       float(np.linalg.norm(self.mag_ned_gauss)))
 
     def estimator_config(self, tuning: Tuning | None = None) -> EskfConfig:
         if self.estimator is not None:

@@ -2,7 +2,7 @@
 
 The firmware is told which parts the vehicle carries (its hardware declaration: a sensor profile dict in
 the format of hil/profiles/*.toml, the parts' datasheet figures resolved) and nothing about the simulator.
-``resolve(profile, layers, home_alt_m)`` derives its parameters from those figures and applies the
+``resolve(profile, layers, home_alt_m, field_gauss)`` derives its parameters from those figures and applies the
 overrides in order, each value keeping where it came from:
 
     origin          what sets it
@@ -21,7 +21,9 @@ Datasheet conversions (units as in the keys of hil/profiles; the results in the 
     accel noise density  N_a[µg/√Hz]/10⁶·g0, RSS with the same for its LSB [mg]
     gnss_delay_ms        the receiver's declared latency
     GNSS Gauss-Markov    fraction and τ as declared; σ_GM = √fraction · σ_pos (horizontal, vertical)
-    mag noise            noise [gauss] RSS the LSB's q/√12
+    mag noise            noise [gauss] RSS the LSB's q/√12 RSS the declared soft-iron residual σ_S·|B| (the
+                         per-axis error of (S − I)·m for a world-model field |B| at home; no filter state
+                         absorbs it, unlike the hard iron)
     baro noise           noise [m] RSS (noise [Pa], LSB/√12 [Pa]) × |dh/dp| of the ISA at the home altitude
 Each conversion is written so that the ``default`` profile gives EskfConfig's defaults bit for bit
 (a division by 10⁶ rather than a product with 1e-6, a term of 0 left out of the RSS); tests assert it.
@@ -103,7 +105,8 @@ TUNABLES = (
     _live("baro_bias_rw_m_rts", "EKF_BARO_B_RW", "baro_bias_rw", "", "m/√s",
           "baro bias random walk (m/s/√Hz; EKF2's is a constant)"),
     _live("mag_noise_gauss", "EKF_MAG_NOISE", "mag_noise_gauss", "EKF2_MAG_NOISE", "gauss",
-          "magnetometer noise, 1-σ per axis (datasheet: noise with its quantisation)"),
+          "magnetometer noise, 1-σ per axis (datasheet: noise with its quantisation and the installation's "
+          "declared soft-iron residual × the field)"),
     _live("baro_noise_m", "EKF_BARO_NOISE", "baro_noise_m", "EKF2_BARO_NOISE", "m",
           "baro height noise, 1-σ (datasheet: height and pressure noise with the quantisation, through the "
           "ISA at the home altitude)"),
@@ -171,7 +174,7 @@ def isa_height_per_pa(alt_m: float) -> float:
     return T0_K / LAPSE_KPM * EXP_INV * (p / P0_PA) ** (EXP_INV - 1.0) / P0_PA
 
 
-def _datasheet(profile: dict | None, home_alt_m: float) -> dict[str, float]:
+def _datasheet(profile: dict | None, home_alt_m: float, field_gauss: float) -> dict[str, float]:
     """The values derived from the declared parts (a figure of 0 is not declared: left out)."""
     if not profile:
         return {}
@@ -183,7 +186,8 @@ def _datasheet(profile: dict | None, home_alt_m: float) -> dict[str, float]:
         * (math.pi / 180.0),
         "accel_noise_mps2_rthz": _rss(imu["accel_noise_ug_rthz"] / 1e6,
                                       imu.get("accel_lsb_mg", 0.0) / 1e3 / sq12 / math.sqrt(rate)) * G0,
-        "mag_noise_gauss": _rss(mag["noise_gauss"], mag.get("lsb_gauss", 0.0) / sq12),
+        "mag_noise_gauss": _rss(mag["noise_gauss"], mag.get("lsb_gauss", 0.0) / sq12,
+                                mag.get("soft_iron_sigma", 0.0) * field_gauss),
         "baro_noise_m": _rss(baro.get("noise_m", 0.0),
                              _rss(baro.get("noise_pa", 0.0), baro.get("lsb_pa", 0.0) / sq12)
                              * isa_height_per_pa(home_alt_m)),
@@ -272,12 +276,13 @@ class Tuning:
         return out
 
 
-def resolve(profile: dict | None, layers=(), home_alt_m: float = 0.0) -> Tuning:
+def resolve(profile: dict | None, layers=(), home_alt_m: float = 0.0, field_gauss: float = 0.5) -> Tuning:
     """The parameters in effect at start: datasheet figures of ``profile`` (None: no parts declared), the
     firmware defaults for the rest, then each ``(origin, table)`` of ``layers`` ([firmware] keys) in order.
+    ``home_alt_m`` and ``field_gauss`` (|world-model field| at home) convert baro and soft-iron figures.
     A table is validated here too (TuningError)."""
     values, origins = _defaults(), dict.fromkeys(BY_KEY, "default")
-    for k, v in _datasheet(profile, home_alt_m).items():
+    for k, v in _datasheet(profile, home_alt_m, field_gauss).items():
         values[k], origins[k] = v, "datasheet"
     for origin, table in layers:
         check_table(table, f"[firmware] ({origin})")

@@ -133,10 +133,11 @@ def test_real_ground_station_against_a_realtime_run(tmp_path):
     assert caps == CAPABILITIES and caps & mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
     assert got["timesync"]["tc1"] > 0                          # our sim time in ns
 
-    names = [s.name for s in SPECS]
-    assert got["param_count"] == len(SPECS)
+    specs = specs_for("eskf")              # the estimator's tunables and the firmware's own (EKF_GPS_DELAY, ...)
+    names = [s.name for s in specs]
+    assert got["param_count"] == len(specs)
     assert sorted(got["params"]) == sorted(names)
-    assert sorted(p["index"] for p in got["params"].values()) == list(range(len(SPECS)))
+    assert sorted(p["index"] for p in got["params"].values()) == list(range(len(specs)))
     assert all(p["type"] == mavlink2.MAV_PARAM_TYPE_REAL32 for p in got["params"].values())
     assert got["params"]["EKF_MAG_GATE"]["value"] == 5.0
     assert got["set"]["EKF_GPS_P_GATE"] == 7.25                 # applied
@@ -149,7 +150,11 @@ def test_real_ground_station_against_a_realtime_run(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     tel = rep["telemetry"]
     assert tel["params"]["EKF_GPS_P_GATE"] == 7.25 and tel["params"]["EKF_MAG_GATE"] == 5.0
-    assert read_param_file(out / "params.txt", SPECS)["EKF_GPS_P_GATE"] == 7.25
+    assert read_param_file(out / "params.txt", specs)["EKF_GPS_P_GATE"] == 7.25
+    # ... and report.json's firmware_params says who set it (the rejected set changes nothing)
+    fp = rep["firmware_params"]
+    assert fp["gnss_pos_gate_sigma"] == {"value": 7.25, "unit": "σ", "origin": "ground station"}
+    assert fp["mag_gate_sigma"] == {"value": 5.0, "unit": "σ", "origin": "default"}
     assert tel["gcs"]["param_sets"] == 2 and tel["gcs"]["param_sets_rejected"] == 1
     assert tel["gcs"]["timesync"] >= 1 and tel["gcs"]["commands_unsupported"] >= 1
     assert tel["inbound"]["accepted"] > 0 and tel["inbound"]["bad_crc"] == 0

@@ -60,12 +60,14 @@ def test_the_default_profile_gives_eskf_configs_values_bit_for_bit():
 
 
 def test_datasheet_profiles_are_tuned_to_their_own_parts():
-    px = tuning.resolve(load_profile("pixhawk6x_like"), (), HOME[2]).values
+    px = tuning.resolve(load_profile("pixhawk6x_like"), (), HOME[2], 0.5).values
     imu = load_profile("pixhawk6x_like")["imu"]
     # white noise density of the datasheet figure and of the LSB's quantisation (σ_q = LSB/√12 at 1 kHz)
     q = imu["gyro_lsb_dps"] / math.sqrt(12.0) / math.sqrt(1000.0)
     assert px["gyro_noise_rps_rthz"] == pytest.approx(math.hypot(0.0028, q) * math.pi / 180.0, rel=1e-12)
-    assert px["mag_noise_gauss"] == pytest.approx(math.hypot(0.00015, 0.000133333 / math.sqrt(12.0)), rel=1e-12)
+    # RM3100 noise, its LSB and the declared 0.5 % soft-iron residual of the installation on a 0.5 G field
+    assert px["mag_noise_gauss"] == pytest.approx(math.sqrt(0.00015 ** 2 + 0.000133333 ** 2 / 12.0 + 0.0025 ** 2),
+                                                  rel=1e-12)
     # MS5611: 1.2 Pa noise and a 1 Pa LSB through the ISA slope at 488 m, checked by a central difference
     h = altitude_from_pressure
     from hil.isa import pressure_from_altitude
