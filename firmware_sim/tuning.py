@@ -44,7 +44,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
-from estimator.eskf import EskfConfig
+from estimator.eskf.filter import EskfConfig
 
 from .drivers import EXP_INV, LAPSE_KPM, P0_PA, T0_K
 from .mav_params import FIRMWARE_SPECS, SPECS

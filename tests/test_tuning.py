@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
 
-from estimator.eskf import DEG, EskfConfig
+from estimator.eskf.filter import DEG, EskfConfig
 from firmware_sim import tuning
 from firmware_sim.drivers import altitude_from_pressure
 from firmware_sim.firmware import Firmware, FirmwareConfig
