@@ -67,8 +67,10 @@ def make_filter(name: str, dtype, cfg: EskfConfig):
 
 class EstimatorTask:
     def __init__(self, filter_name: str, dtype, cfg: EskfConfig, gnss_gm_fraction: float = 0.8,
-                 align_samples: int = 50):
+                 align_samples: int = 50, no_gnss_aid=None):
         self.filter = make_filter(filter_name, dtype, cfg)
+        # without GNSS (firmware_sim/no_gnss_aid.py): accel + mag alignment and a constant-position aid
+        self.no_gnss_aid = None if filter_name in ATTITUDE_ONLY else no_gnss_aid
         self.filter_name = filter_name
         self.attitude_only = filter_name in ATTITUDE_ONLY
         # a filter without hard-iron states (the MEKF AHRS, the 15-state ESKF) must treat the
@@ -132,6 +134,8 @@ class EstimatorTask:
             self.input_log.on_imu(s.t_us, s.gyro_b_rps, s.accel_b_mps2)
         self.t_imu_us = s.t_us
         self._gyro_last = s.gyro_b_rps
+        if self.no_gnss_aid is not None:
+            self.no_gnss_aid.on_imu(self, s.t_us)
         if self._aligned:                     # nothing un-initialises a filter once it runs
             return
         f = self.filter
@@ -180,6 +184,8 @@ class EstimatorTask:
             return
         if not self.filter.initialised:
             self._baro_last_m = h_amsl_m
+            return
+        if self.baro_offset_m is None:        # aligned without GNSS before any baro sample: no reference
             return
         var = self.filter.cfg.baro_noise_m ** 2
         self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (var,))

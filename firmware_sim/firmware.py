@@ -47,6 +47,7 @@ from .health import Health
 from .input_log import InputLog
 from .latency import FusionWatch, LatencyProbe
 from .mav_params import ParamTable, specs_for, write_param_file
+from .no_gnss_aid import ConstantPositionAid
 from .scheduler import Scheduler
 from .state_log import StateLog
 from .telemetry import TelemetryTask
@@ -91,6 +92,7 @@ class FirmwareConfig:
     gnss_fuse_at_arrival: bool = False      # ablation: fixes taken as current at reception
     sensor_nominal_latency_us: int = 0      # stamps messages without a sample time: reception − this
     mav_type: int = MAV_TYPE_FIXED_WING     # the airframe's MAV_TYPE (HEARTBEAT, land-detector preset)
+    no_gnss_aid: bool = False               # no GNSS: align from accel + mag, constant-position aid (no_gnss_aid.py)
 
     def estimator_config(self) -> EskfConfig:
         if self.estimator is not None:
@@ -104,7 +106,8 @@ class Firmware:
         self.cfg = cfg
         self.home = home = tuple(cfg.home)
         self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(),
-                                       gnss_gm_fraction=cfg.gnss_gm_fraction)
+                                       gnss_gm_fraction=cfg.gnss_gm_fraction,
+                                       no_gnss_aid=ConstantPositionAid() if cfg.no_gnss_aid else None)
         est.warmup()
         self.imu_drv = Driver(imu_rx)      # IMU samples carry their sample time on every link
         self.mav = mav = MavlinkOut(cfg.mavlink_out, cfg.tlog_path, signing_key=cfg.mavlink_key,
