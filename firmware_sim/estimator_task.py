@@ -70,7 +70,7 @@ class EstimatorTask:
                  align_samples: int = 50, no_gnss_aid=None):
         self.filter = make_filter(filter_name, dtype, cfg)
         # without GNSS (firmware_sim/no_gnss_aid.py): accel + mag alignment and a constant-position aid
-        self.no_gnss_aid = None if filter_name in ATTITUDE_ONLY else no_gnss_aid
+        self.no_gnss_aid = no_gnss_aid
         self.filter_name = filter_name
         self.attitude_only = filter_name in ATTITUDE_ONLY
         # a filter without hard-iron states (the MEKF AHRS, the 15-state ESKF) must treat the
@@ -193,6 +193,8 @@ class EstimatorTask:
     def on_gnss(self, g) -> None:
         if not self.sensors["gnss"].put(g.t_us, g.p_ned_m, g.v_ned_mps):
             return
+        if self.no_gnss_aid is not None:
+            self.no_gnss_aid.on_gnss(g.t_us)
         self._ver += 1
         f = self.filter
         if self.attitude_only:

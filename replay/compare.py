@@ -75,17 +75,16 @@ def score(t_rows: np.ndarray, est: dict, ref: dict, t_start_us: int, window_end_
            "roll_max_deg": float(np.max(np.abs(e[:, 0]))) if len(e) else float("nan"),
            "pitch_max_deg": float(np.max(np.abs(e[:, 1]))) if len(e) else float("nan"),
            "samples": int(both.sum())}
-    for key, name in (("p", "position"), ("v", "velocity")):
+    for key, unit in (("p", "m"), ("v", "mps")):
         if key not in est or key not in ref:
             continue
-        ok = win & np.all(np.isfinite(est[key]), axis=1) & np.all(np.isfinite(ref[key]), axis=1)
-        if not ok.any():
-            continue
-        d = est[key][ok] - ref[key][ok]
-        out[f"{name}_horizontal_rms_m" if key == "p" else "velocity_horizontal_rms_mps"] = \
-            _rms(np.hypot(d[:, 0], d[:, 1]))
-        out[f"{name}_vertical_rms_m" if key == "p" else "velocity_vertical_rms_mps"] = _rms(d[:, 2])
-        out[f"{name}_samples"] = int(ok.sum())
+        name = "position" if key == "p" else "velocity"
+        d = est[key] - ref[key]
+        for part, cols in (("horizontal", [0, 1]), ("vertical", [2])):
+            ok = win & np.all(np.isfinite(d[:, cols]), axis=1)
+            if ok.any():
+                out[f"{name}_{part}_rms_{unit}"] = _rms(np.linalg.norm(d[ok][:, cols], axis=1))
+                out[f"{name}_{part}_samples"] = int(ok.sum())
     return out
 
 

@@ -96,7 +96,7 @@ def firmware_config(log: LogData, mapped: Mapped, opts: ReplayOptions, home, m_n
     return FirmwareConfig(home=home, mag_ned_gauss=m_ned, filter=opts.filter, dtype=opts.dtype,
                           gnss_latency_us=mapped.gnss_delay_us, estimator=ecfg, mavlink_out=opts.mavlink_out,
                           tlog_path=opts.tlog_path, params=opts.firmware_params or None, realtime=opts.realtime,
-                          no_gnss_aid=not log.has_fix)
+                          no_gnss_aid=True)
 
 
 def home_of(log: LogData) -> tuple[float, float, float]:
@@ -165,6 +165,8 @@ def references(log: LogData, t0_us: int, t_rows: np.ndarray, home) -> tuple[str,
         if s is None or not log.has_fix:
             return {}
         p = _ned_about(home, s.cols["ref"], s.cols["p_ned_m"], _undulation_m(log))
+        if not np.any(s.cols["ref"][:, 2]):     # origin altitude not logged (SITL ground truth): no vertical
+            p[:, 2] = np.nan
         return {"p": on_rows(t_rows, s.t_us - t0_us, p, False),
                 "v": on_rows(t_rows, s.t_us - t0_us, s.cols["v_ned_mps"], False)}
 
@@ -221,9 +223,9 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     cmp["sources"] = {"imu": log.imu.source, "mag": log.mag.source or None, "baro": log.baro.source or None,
                       "gnss": log.gnss.source or None}
     cmp["notes"] = list(log.notes)
-    if not log.has_fix and not fw.est.attitude_only:
-        cmp["no_gnss_aid"] = fw.est.no_gnss_aid.report()
-        cmp["notes"].append("fake position: the gnss_pos figures are the constant-position pseudo-measurement's")
+    cmp["no_gnss_aid"] = aid = fw.est.no_gnss_aid.report()
+    if aid["pseudo_measurements"] and not fw.est.attitude_only:
+        cmp["notes"].append("fake position: the gnss_pos figures include the constant-position pseudo-measurement")
     cmp["inputs"] = {"home": list(home), "mag_ned_gauss": list(m_ned), "mag_reference_from":
                      f"the log's first {MAG_REF_S:g} s of magnetometer and accelerometer, declination {decl_src}",
                      "declination_deg": decl, "time_origin_us": t0,

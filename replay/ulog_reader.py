@@ -106,8 +106,12 @@ def _topic(ulog, name: str, instance: int = 0):
 
 
 def _t_sample(d) -> np.ndarray:
-    t = d["timestamp_sample"] if "timestamp_sample" in d else d["timestamp"]
-    return np.asarray(t, np.int64)
+    """``timestamp_sample`` where the topic fills it (some SITL ground-truth topics log it as 0), else ``timestamp``."""
+    t = np.asarray(d["timestamp"], np.int64)
+    if "timestamp_sample" in d:
+        ts = np.asarray(d["timestamp_sample"], np.int64)
+        return np.where(ts > 0, ts, t)
+    return t
 
 
 def _vec(d, stem: str, n: int = 3) -> np.ndarray:
@@ -215,6 +219,7 @@ def _gnss_series(d, source: str) -> Series:
         lat, lon = np.asarray(d["lat"], float) * 1e-7, np.asarray(d["lon"], float) * 1e-7
         msl = np.asarray(d["alt"], float) * 1e-3
         alt = np.asarray(d["alt_ellipsoid"], float) * 1e-3 if "alt_ellipsoid" in d else msl
+    alt = np.where(alt != 0.0, alt, msl)       # alt_ellipsoid left 0 by some drivers (SITL PX4 1.8)
     v = np.column_stack([np.asarray(d[f"vel_{a}_m_s"], float) for a in "ned"])
     return Series(np.asarray(d["timestamp"], np.int64), {
         "lat_deg": lat, "lon_deg": lon, "alt_m": alt, "alt_msl_m": msl, "v_ned_mps": v,
