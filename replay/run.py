@@ -85,7 +85,7 @@ def mag_reference(log: LogData, decl_deg: float) -> tuple[float, float, float]:
 
 
 def firmware_config(log: LogData, mapped: Mapped, opts: ReplayOptions, home, m_ned) -> FirmwareConfig:
-    from estimator.eskf import EskfConfig   # the filter configuration type the firmware takes
+    from estimator.eskf import EskfConfig  # the filter configuration type the firmware takes
 
     gates = {**EskfConfig().gates_sigma, **mapped.gates_sigma}
     ecfg = EskfConfig(mag_ned_gauss=tuple(m_ned), lever_arm_b_m=tuple(mapped.lever_arm_b_m),

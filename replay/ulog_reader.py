@@ -206,8 +206,8 @@ def _baro(ulog) -> Series:
     return _empty({"pressure_pa": (), "temperature_c": ()})
 
 
-_GNSS_COLS = {"lat_deg": (), "lon_deg": (), "alt_m": (), "alt_msl_m": (), "v_ned_mps": (3,), "fix_type": (), "num_sats": (),
-              "h_acc_m": (), "v_acc_m": (), "s_acc_mps": ()}
+_GNSS_COLS = {"lat_deg": (), "lon_deg": (), "alt_m": (), "alt_msl_m": (), "v_ned_mps": (3,), "fix_type": (),
+              "num_sats": (), "h_acc_m": (), "v_acc_m": (), "s_acc_mps": ()}
 
 
 def _gnss_series(d, source: str) -> Series:

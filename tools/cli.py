@@ -23,6 +23,7 @@ from tools.cli_common import (
     prepare_out,
     seed_arg,
 )
+from tools.replay_cli import add_replay_parser, cmd_replay
 from tools.run_cli import add_run_parser, cmd_run
 
 
@@ -140,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=Parser)
     sub.required = True
     add_run_parser(sub, FILTERS)
+    add_replay_parser(sub, FILTERS)
     sub.add_parser("scenarios", help="list the built-in scenarios, one line each")
     _add_profile(sub, FILTERS)
     _add_allan(sub)
@@ -172,6 +174,8 @@ def _dispatch(args) -> int:
         return rc
     if args.cmd == "run":
         return cmd_run(args)
+    if args.cmd == "replay":
+        return cmd_replay(args)
     if args.cmd == "scenarios":
         return cmd_scenarios(args)
     if args.cmd == "profile":
