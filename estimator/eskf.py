@@ -229,19 +229,22 @@ class Eskf(NavStateViews):
 
     # ---------------------------------------------------------------- initialisation
     def initialise(self, t_us: int, accel_mean_b, mag_b, p_ned_m, v_ned_mps,
-                   gnss_sigma=(1.0, 1.0, 2.0), baro_from_gnss: bool = False) -> None:
+                   gnss_sigma=(1.0, 1.0, 2.0), baro_from_gnss: bool = False, gyro_bias_rps=None) -> None:
         """Align from sensor data alone and start the filter at sample time ``t_us``.
 
         Tilt from the mean specific force, heading from the magnetometer against the world-model
         field, position and velocity from a GNSS fix whose total 1-σ is ``gnss_sigma`` (N, E, D).
         The initial covariance carries the correlations this creates: p̂ = z = p + b + w gives
         δp = −(b + w) and δb_gnss = b; with ``baro_from_gnss`` the baro offset was set from the
-        same fix, so δb_baro = δp_d.
+        same fix, so δb_baro = δp_d. ``gyro_bias_rps``: an optional prior of the gyro bias (the mean gyro of
+        a stationary start); its σ stays ``sigma0_gyro_bias_rps``.
         """
         c, L = self.cfg, self.layout
         m_ned = self.prm[PRM["mag_n_x"]:PRM["mag_n_x"] + 3].astype(np.float64)
         x = self.x
         x[:] = initial_nominal(L, accel_mean_b, mag_b, m_ned, p_ned_m, v_ned_mps)
+        if gyro_bias_rps is not None:
+            x[L.x["gyro_bias"]] = gyro_bias_rps
         P = initial_covariance(L, c, gnss_sigma, baro_from_gnss)
         self.P[:] = P
         self.xo[:] = x

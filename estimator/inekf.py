@@ -160,7 +160,7 @@ class Inekf(NavStateViews):
 
     # ---------------------------------------------------------------- initialisation
     def initialise(self, t_us: int, accel_mean_b, mag_b, p_ned_m, v_ned_mps,
-                   gnss_sigma=(1.0, 1.0, 2.0), baro_from_gnss: bool = False) -> None:
+                   gnss_sigma=(1.0, 1.0, 2.0), baro_from_gnss: bool = False, gyro_bias_rps=None) -> None:
         """Align from sensor data alone and start the filter at sample time ``t_us``.
 
         Tilt from the mean specific force, heading from the magnetometer against the world-model
@@ -173,6 +173,8 @@ class Inekf(NavStateViews):
         c, L = self.cfg, self.layout
         m_ned = self.prm[PRM["mag_n_x"]:PRM["mag_n_x"] + 3].astype(np.float64)
         x = initial_nominal(L, accel_mean_b, mag_b, m_ned, p_ned_m, v_ned_mps)
+        if gyro_bias_rps is not None:         # optional prior (a stationary start's mean gyro), as the ESKF
+            x[L.x["gyro_bias"]] = gyro_bias_rps
         Pn = initial_covariance(L, c, gnss_sigma, baro_from_gnss)
         d = L.dx
         # navigation (φ in NED, δv, δp) → invariant (φ, ρ_v, ρ_p): ρ_v = δv + [v̂]× φ, ρ_p = δp

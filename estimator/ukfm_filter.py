@@ -101,10 +101,12 @@ class UkfmFilter:
         EK.nominal_step(xs, self.layout.lay, self.prm, 0.0, 0.0, 0.0, 0.0, 0.0, -9.8, self.dtype.type(0.001))
 
     def initialise(self, t_us: int, accel_mean_b, mag_b, p_ned_m, v_ned_mps,
-                   gnss_sigma=(1.0, 1.0, 2.0), baro_from_gnss: bool = False) -> None:
+                   gnss_sigma=(1.0, 1.0, 2.0), baro_from_gnss: bool = False, gyro_bias_rps=None) -> None:
         L = self.layout
         m_ned = self.prm[PRM["mag_n_x"]:PRM["mag_n_x"] + 3].astype(np.float64)
         x0 = initial_nominal(L, accel_mean_b, mag_b, m_ned, p_ned_m, v_ned_mps)
+        if gyro_bias_rps is not None:         # optional prior (a stationary start's mean gyro), as the ESKF
+            x0[L.x["gyro_bias"]] = gyro_bias_rps
         self.u.start(x0, initial_covariance(L, self.cfg, gnss_sigma, baro_from_gnss))
         self.t_horizon_us = int(t_us)
         # drop buffered samples at or before the start; the rest are the horizon's future

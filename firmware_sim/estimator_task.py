@@ -67,10 +67,11 @@ def make_filter(name: str, dtype, cfg: EskfConfig):
 
 class EstimatorTask:
     def __init__(self, filter_name: str, dtype, cfg: EskfConfig, gnss_gm_fraction: float = 0.8,
-                 align_samples: int = 50, no_gnss_aid=None):
+                 align_samples: int = 50, no_gnss_aid=None, static_gyro_bias=None):
         self.filter = make_filter(filter_name, dtype, cfg)
         # without GNSS (firmware_sim/no_gnss_aid.py): accel + mag alignment and a constant-position aid
         self.no_gnss_aid = no_gnss_aid
+        self.static_gyro_bias = static_gyro_bias     # firmware_sim/static_align.py: gyro-bias prior, or None
         self.filter_name = filter_name
         self.attitude_only = filter_name in ATTITUDE_ONLY
         # a filter without hard-iron states (the MEKF AHRS, the 15-state ESKF) must treat the
@@ -144,8 +145,10 @@ class EstimatorTask:
         else:
             self._acc_sum += s.accel_b_mps2
             self._acc_n += 1
+            if self.static_gyro_bias is not None:
+                self.static_gyro_bias.add(s.gyro_b_rps)
             if self.attitude_only and self._acc_n >= self.align_samples and self._mag_last is not None:
-                f.initialise(s.t_us, self._acc_sum / self._acc_n, self._mag_last)
+                f.initialise(s.t_us, self._acc_sum / self._acc_n, self._mag_last, **self.gyro_prior())
 
     @property
     def omega_b_rps(self) -> np.ndarray:
@@ -213,6 +216,11 @@ class EstimatorTask:
         if self.input_log is not None:
             self.input_log.on_meas(kind, t_us, z, var)
 
+    def gyro_prior(self) -> dict:
+        """``initialise`` keywords: the stationary start's gyro bias when enabled and found, else none."""
+        b = None if self.static_gyro_bias is None else self.static_gyro_bias.prior()
+        return {} if b is None else {"gyro_bias_rps": b}
+
     def _try_align(self, g) -> None:
         if self._acc_n < self.align_samples or self._mag_last is None or self._baro_last_m is None:
             return
@@ -220,7 +228,8 @@ class EstimatorTask:
             return
         acc_mean = self._acc_sum / self._acc_n
         self.filter.initialise(g.t_us, acc_mean, self._mag_last, g.p_ned_m, g.v_ned_mps,
-                               gnss_sigma=(g.h_acc_m, g.h_acc_m, g.v_acc_m), baro_from_gnss=True)
+                               gnss_sigma=(g.h_acc_m, g.h_acc_m, g.v_acc_m), baro_from_gnss=True,
+                               **self.gyro_prior())
         # baro height offset so that baro height = −p_d at alignment
         self.baro_offset_m = self._baro_last_m + float(g.p_ned_m[2])
         if self.input_log is not None and self.filter.initialised:

@@ -50,6 +50,7 @@ from .mav_params import ParamTable, specs_for, write_param_file
 from .no_gnss_aid import ConstantPositionAid
 from .scheduler import Scheduler
 from .state_log import StateLog
+from .static_align import StaticGyroBias
 from .telemetry import TelemetryTask
 
 __all__ = ["SNAP", "SNAP_LEN", "Firmware", "FirmwareConfig"]
@@ -93,6 +94,7 @@ class FirmwareConfig:
     sensor_nominal_latency_us: int = 0      # stamps messages without a sample time: reception − this
     mav_type: int = MAV_TYPE_FIXED_WING     # the airframe's MAV_TYPE (HEARTBEAT, land-detector preset)
     no_gnss_aid: bool = False               # no GNSS: align from accel + mag, constant-position aid (no_gnss_aid.py)
+    static_gyro_bias: bool = False          # a stationary start's mean gyro as the gyro-bias prior (static_align.py)
 
     def estimator_config(self) -> EskfConfig:
         if self.estimator is not None:
@@ -107,7 +109,8 @@ class Firmware:
         self.home = home = tuple(cfg.home)
         self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(),
                                        gnss_gm_fraction=cfg.gnss_gm_fraction,
-                                       no_gnss_aid=ConstantPositionAid() if cfg.no_gnss_aid else None)
+                                       no_gnss_aid=ConstantPositionAid() if cfg.no_gnss_aid else None,
+                                       static_gyro_bias=StaticGyroBias() if cfg.static_gyro_bias else None)
         est.warmup()
         self.imu_drv = Driver(imu_rx)      # IMU samples carry their sample time on every link
         self.mav = mav = MavlinkOut(cfg.mavlink_out, cfg.tlog_path, signing_key=cfg.mavlink_key,

@@ -88,7 +88,7 @@ class ConstantPositionAid:
         baro = task._baro_last_m
         s = self.sigma_pos_m
         task.filter.initialise(t_us, task._acc_sum / task._acc_n, task._mag_last, self._p0, np.zeros(3),
-                               gnss_sigma=(s, s, s), baro_from_gnss=baro is not None)
+                               gnss_sigma=(s, s, s), baro_from_gnss=baro is not None, **task.gyro_prior())
         if baro is not None:
             task.baro_offset_m = baro
         self.aligned_without_gnss = True

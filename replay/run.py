@@ -96,7 +96,7 @@ def firmware_config(log: LogData, mapped: Mapped, opts: ReplayOptions, home, m_n
     return FirmwareConfig(home=home, mag_ned_gauss=m_ned, filter=opts.filter, dtype=opts.dtype,
                           gnss_latency_us=mapped.gnss_delay_us, estimator=ecfg, mavlink_out=opts.mavlink_out,
                           tlog_path=opts.tlog_path, params=opts.firmware_params or None, realtime=opts.realtime,
-                          no_gnss_aid=True)
+                          no_gnss_aid=True, static_gyro_bias=True)
 
 
 def home_of(log: LogData) -> tuple[float, float, float]:
@@ -223,6 +223,7 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     cmp["sources"] = {"imu": log.imu.source, "mag": log.mag.source or None, "baro": log.baro.source or None,
                       "gnss": log.gnss.source or None}
     cmp["notes"] = list(log.notes)
+    cmp["static_gyro_bias"] = fw.est.static_gyro_bias.report()
     cmp["no_gnss_aid"] = aid = fw.est.no_gnss_aid.report()
     if aid["pseudo_measurements"] and not fw.est.attitude_only:
         cmp["notes"].append("fake position: the gnss_pos figures include the constant-position pseudo-measurement")
