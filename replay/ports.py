@@ -75,7 +75,9 @@ def imu_port(log, t0_us: int, t_end_us: int) -> LogPort:
 
 
 def sensor_port(log, t0_us: int, t_end_us: int, gnss_delay_us: int, pos_floor_m: float,
-                vel_floor_mps: float) -> LogPort:
+                vel_floor_mps: float, gnss_use=None) -> LogPort:
+    """Mag, baro and GNSS records; ``gnss_use`` (a mask over the log's fixes, replay/gnss_checks.py) keeps
+    the fixes the onboard EKF2 would have used (default: all)."""
     ticks, arrivals, msgs = [], [], []
     t = log.mag.t_us - t0_us
     m = log.mag.cols["m_gauss"]
@@ -92,7 +94,8 @@ def sensor_port(log, t0_us: int, t_end_us: int, gnss_delay_us: int, pos_floor_m:
     g = log.gnss.cols
     t_arr = log.gnss.t_us - t0_us
     t_smp = t_arr - int(gnss_delay_us)
-    for k in np.flatnonzero((t_smp > 0) & (t_arr <= t_end_us)):
+    use = np.ones(len(t_arr), bool) if gnss_use is None else np.asarray(gnss_use, bool)
+    for k in np.flatnonzero((t_smp > 0) & (t_arr <= t_end_us) & use):
         ticks.append(_due(t_arr[k]))
         arrivals.append(t_arr[k])
         msgs.append(GnssFix(int(t_smp[k]), float(g["lat_deg"][k]), float(g["lon_deg"][k]), float(g["alt_m"][k]),

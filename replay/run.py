@@ -26,6 +26,7 @@ import pymap3d
 from firmware_sim.firmware import SNAP, Firmware, FirmwareConfig
 
 from .compare import nis_summary, on_rows, score
+from .gnss_checks import gnss_use_mask
 from .params_map import Mapped, map_params
 from .ports import TICK_US, imu_port, sensor_port, time_origin_us
 from .ulog_reader import LogData
@@ -195,7 +196,9 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
                          f"({(t_to - t_imu0) * 1e-6:.1f} s of IMU data)")
     imu_rx = imu_port(log, t0, t_to)
     imu_rx.skip_before(t_from)
-    sensor_rx = sensor_port(log, t0, t_to, mapped.gnss_delay_us, mapped.gnss_pos_floor_m, mapped.gnss_vel_floor_mps)
+    gnss_use, gnss_rep = gnss_use_mask(log.gnss, log.params)
+    sensor_rx = sensor_port(log, t0, t_to, mapped.gnss_delay_us, mapped.gnss_pos_floor_m, mapped.gnss_vel_floor_mps,
+                            gnss_use)
     sensor_rx.skip_before(t_from)
     fw = Firmware(firmware_config(log, mapped, opts, home, m_ned), imu_rx, sensor_rx)
     t_first = (t_from // TICK_US + 1) * TICK_US
@@ -208,7 +211,7 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
            "sig_e": rows[:, SNAP["sig_e"]], "sig_p": rows[:, SNAP["sig_p"]]}
     ref_name, ref, ekf2 = references(log, t0, t_rows, home)
     scored_est = {"q": est["q"]}
-    if log.has_fix and fw.est.attitude_only is False:
+    if log.has_fix and gnss_rep["used"] and not fw.est.attitude_only:
         scored_est.update(p=est["p"], v=est["v"])
     t_start = t_imu0 + int(round(opts.convergence_s * 1e6))
     cmp = {"log": Path(log.path).name, "filter": opts.filter, "dtype": opts.dtype, "reference": ref_name,
@@ -223,6 +226,9 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     cmp["sources"] = {"imu": log.imu.source, "mag": log.mag.source or None, "baro": log.baro.source or None,
                       "gnss": log.gnss.source or None}
     cmp["notes"] = list(log.notes)
+    cmp["gnss_checks"] = gnss_rep
+    if log.has_fix and not gnss_rep["used"]:
+        cmp["notes"].append("no GNSS fix passed EKF2's quality checks: position not scored")
     cmp["static_gyro_bias"] = fw.est.static_gyro_bias.report()
     cmp["no_gnss_aid"] = aid = fw.est.no_gnss_aid.report()
     if aid["pseudo_measurements"] and not fw.est.attitude_only:
