@@ -1,0 +1,122 @@
+"""Replay of the shared real and SITL PX4 logs through the firmware (issue 14), scored against each log's
+reference: attitude_estimator_q (the 2016 hand-moved board), EKF2 (the static CubeOrange), ground truth
+(the two SITL logs, with EKF2 scored beside ours). Logs in ../shared/data/ulog/; each test skips with the
+reason when its log is absent.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim.estimator_task import FILTERS
+from replay.run import ReplayOptions, replay
+from replay.ulog_reader import read_log
+
+ULOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ulog"
+AUAV = ULOG / "pyulog_sample_auavx21_2016.ulg"
+CUBE = ULOG / "pyulog_sample_log_small_cubeorange.ulg"
+SITL_GT = (ULOG / "sitl_6ba1abc7_with_groundtruth.ulg", ULOG / "sitl_pyulog_tagged_with_groundtruth.ulg")
+TAKEOFF = ULOG / "sitl_pyulog_px4_events_takeoff.ulg"
+_cache: dict = {}
+
+
+def _log(path: Path):
+    if not path.is_file():
+        pytest.skip(f"shared PX4 log not present: {path}")
+    if path not in _cache:
+        _cache[path] = read_log(path)
+    return _cache[path]
+
+
+@pytest.mark.parametrize("flt", ["eskf", "mekf"])
+def test_auavx21_hand_moved_board_against_attitude_estimator_q(flt):
+    """No GNSS, no baro: the ESKF aligns from accel + mag and holds a constant-position pseudo-measurement;
+    the MEKF gets a zero-velocity fix. Roll and pitch within 1.5° RMS of the onboard q estimator."""
+    log = _log(AUAV)
+    assert not log.has_fix and log.imu.source == "sensor_combined" and 240 < log.imu.rate_hz() < 256
+    c = replay(log, ReplayOptions(filter=flt)).compare
+    assert c["reference"] == "attitude_estimator_q"
+    assert c["samples"] > 6000                      # 64 s of 10 ms rows after the 5 s window
+    assert c["roll_rms_deg"] <= 1.5 and c["pitch_rms_deg"] <= 1.5, c
+    assert "no GNSS fix: position not scored" in c["notes"]
+    assert "position_horizontal_rms_m" not in c
+    assert c["no_gnss_aid"]["pseudo_measurements"] > 300
+    if flt == "eskf":
+        assert c["no_gnss_aid"]["aligned_without_gnss"]
+
+
+@pytest.mark.parametrize("flt", sorted(FILTERS))
+def test_cubeorange_static_every_filter_against_ekf2_with_gyro_bias(flt):
+    """Static on the ground: roll/pitch within 0.5° of EKF2, and the static gyro bias (the mean gyro of a
+    board at rest; EKF2's own estimate is 0.0046 rad/s on x) recovered within 0.001 rad/s."""
+    log = _log(CUBE)
+    c = replay(log, ReplayOptions(filter=flt)).compare
+    assert c["reference"] == "ekf2" and c["samples"] >= 140
+    assert c["roll_rms_deg"] <= 0.5 and c["pitch_rms_deg"] <= 0.5, c
+    mean_gyro = log.imu.cols["gyro_rps"].mean(axis=0)
+    assert abs(mean_gyro[0] - 0.0045) < 0.0005            # the log's static bias, independent of the filter
+    b = np.array(c["gyro_bias_rps"])
+    assert np.all(np.abs(b[:2] - mean_gyro[:2]) < 0.001), (b, mean_gyro)
+    # EKF2 never used this receiver (eph 3.3 m, speed accuracy 0.5–0.7 m/s: its checks failed)
+    assert c["gnss_checks"]["applied"] and c["gnss_checks"]["used"] == 0
+
+
+@pytest.mark.parametrize("path", SITL_GT, ids=lambda p: p.stem)
+@pytest.mark.parametrize("flt", ["eskf", "mekf"])
+def test_sitl_logs_against_ground_truth_with_ekf2_beside(path, flt):
+    log = _log(path)
+    c = replay(log, ReplayOptions(filter=flt)).compare
+    assert c["reference"] == "groundtruth"
+    assert c["roll_rms_deg"] <= 0.5 and c["pitch_rms_deg"] <= 0.5, c
+    e = c["ekf2_vs_reference"]
+    assert e["samples"] > 100 and all(math.isfinite(e[k]) for k in ("roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg"))
+    if flt == "eskf":                                   # GNSS used: position against the ground truth
+        assert c["position_horizontal_rms_m"] < 0.5
+
+
+@pytest.mark.parametrize("flt", sorted(FILTERS))
+def test_takeoff_log_completes_for_every_filter(flt):
+    log = _log(TAKEOFF)
+    r = replay(log, ReplayOptions(filter=flt))
+    ok = np.all(np.isfinite(r.est["q"]), axis=1)
+    assert ok.sum() > 0.9 * len(ok)
+    assert np.all(np.isfinite(r.est["q"][np.flatnonzero(ok)[0]:]))     # finite from alignment to the end
+    assert r.fw_report["numeric"]["nonfinite_checks"] == 0
+    c = r.compare
+    assert c["samples"] > 2000 and math.isfinite(c["roll_rms_deg"])
+
+
+def test_gnss_delay_parameter_changes_the_gnss_innovations():
+    """The takeoff log climbs to ~2 m: stamping its fixes with another delay than EKF2_GPS_DELAY (110 ms)
+    moves their vertical velocity against the IMU and changes the innovation RMS (measured: 0.228, 0.224,
+    0.245 m/s for 0, 110, 400 ms); the log's own delay gives the smallest."""
+    log = _log(TAKEOFF)
+    assert log.params["EKF2_GPS_DELAY"] == pytest.approx(110.0)
+    rms = {}
+    for delay_ms in (0.0, 110.0, 400.0):
+        c = replay(log, ReplayOptions(filter="eskf", ekf2_overrides={"EKF2_GPS_DELAY": delay_ms})).compare
+        assert c["inputs"]["params"]["gnss_delay_us"]["value"] == int(delay_ms * 1000)
+        rms[delay_ms] = c["sensors"]["gnss_vel"]["innovation_rms"][2]
+    assert rms[400.0] > 1.05 * rms[110.0] and rms[0.0] > rms[110.0], rms
+
+
+def test_cli_writes_the_run_columns_and_strict_json(tmp_path, capsys):
+    from tools.cli import main
+
+    _log(CUBE)
+    out = tmp_path / "out"
+    assert main(["replay", str(CUBE), "--out", str(out), "--quiet"]) == 0
+    for name in ("compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog"):
+        assert (out / name).is_file(), name
+    c = json.loads((out / "compare.json").read_text())
+    assert all(isinstance(c[k], float) for k in ("roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg"))
+    assert isinstance(c["samples"], int) and c["window_s"][0] == 5.0 and 190 < c["imu_rate_hz"] < 210
+    assert c["inputs"]["params"]["gnss_delay_us"] == {"value": 110000, "from": ["EKF2_GPS_DELAY"], "source": "log"}
+    head = (out / "estimate.csv").read_text().splitlines()[0]
+    assert head.startswith("t_us,roll_deg,pitch_deg,yaw_deg,qw,qx,qy,qz,pn_m") and head.endswith("sigma_pd_m")
+    assert (out / "reference.csv").read_text().splitlines()[0].endswith("vd_mps")
