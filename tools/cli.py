@@ -52,6 +52,9 @@ BENCH_TARGETS = {
             "Time, in µs of CPU time per simulated 1 ms tick, the plant (c172x in the run's 1000-tick blocks) "
             "alone and with the IMU, magnetometer, baro and GNSS models of the default profile, and the F450 "
             "with its controller, against JSBSim's bare FGFDMExec.run(). Same JSON shape as `bench kernels`."),
+    "replay": ("how fast the ESKF replays the shared PX4 logs (x log time, telemetry off)",
+               "Replay the shared PX4 logs (../shared/data/ulog/) through the firmware with the ESKF and the MEKF, "
+               "telemetry off, and print log seconds per CPU second of the loop (target >= 50x)."),
     "sitl": ("the real-time factor of whole SITL runs, with a per-layer breakdown",
              "Run the default scenario as `kfsitl run` does, with the CLI's defaults (default link mapping, and "
              "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
@@ -199,6 +202,10 @@ def _dispatch(args) -> int:
         from tools.bench_sitl import run_bench_sitl
 
         return run_bench_sitl(args.json, quick=args.quick)
+    if args.cmd == "bench" and args.what == "replay":
+        from tools.bench_replay import run_bench_replay
+
+        return run_bench_replay(args.json, quick=args.quick)
     if args.cmd == "bench" and args.what == "links":
         from tools.bench_links import run_bench_links
 
