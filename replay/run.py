@@ -113,7 +113,7 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
     n_rows = (t_last - t_first) // ROW_US + 2
     t_rows = np.zeros(n_rows, np.int64)
     rows = np.full((n_rows, len(fw.snapshot())), np.nan)
-    est, status = fw.est, fw.filter.status
+    est, flt = fw.est, fw.filter
     kinds = [(i, k) for i, k in enumerate(("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity"))]
     seen = [0] * len(kinds)
     innov = {k: [] for _, k in kinds}
@@ -126,6 +126,7 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
             fw.pace(t)
         if est.fusions != n_fus:
             n_fus = est.fusions
+            status = flt.status           # read here: a filter may replace its status array (UKF-M)
             for j, kind in kinds:
                 rec = status[j]
                 n = int(rec["n_fused"])
