@@ -86,9 +86,13 @@ class ConstantPositionAid:
         if self._t_fix_us is not None or t_us - self._t_ready_us < self.wait_us:
             return                              # a fix came, or may still come: the task's GNSS alignment
         baro = task._baro_last_m
-        s = self.sigma_pos_m
+        # initialise() reads gnss_sigma as a fix's total σ (white + the Gauss-Markov bias it correlates the
+        # position with); with σ_p alone the bias share would be capped at σ_p² and P would be singular
+        # (the UKF-M's Cholesky then fails on every update)
+        c, s2 = task.filter.cfg, self.sigma_pos_m ** 2
+        sig = (np.sqrt(s2 + c.gnss_bias_sigma ** 2),) * 2 + (np.sqrt(s2 + c.gnss_bias_sigma_d ** 2),)
         task.filter.initialise(t_us, task._acc_sum / task._acc_n, task._mag_last, self._p0, np.zeros(3),
-                               gnss_sigma=(s, s, s), baro_from_gnss=baro is not None, **task.gyro_prior())
+                               gnss_sigma=sig, baro_from_gnss=baro is not None, **task.gyro_prior())
         if baro is not None:
             task.baro_offset_m = baro
         self.aligned_without_gnss = True

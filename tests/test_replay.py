@@ -74,6 +74,10 @@ def test_cubeorange_static_every_filter_against_ekf2_with_gyro_bias(flt):
     assert abs(b[0] - mean_gyro[0]) < 0.001, (b, mean_gyro)
     # EKF2 never used this receiver (eph 3.3 m, speed accuracy 0.5–0.7 m/s: its checks failed)
     assert c["gnss_checks"]["applied"] and c["gnss_checks"]["used"] == 0
+    # every aid is fused (the UKF-M once rejected all: a singular P from the no-GNSS alignment), and its
+    # innovations recorded
+    for kind, v in c["sensors"].items():
+        assert v["fused"] > 0.9 * (v["fused"] + v["rejected"]) and v["recorded"] == v["fused"], (kind, v)
 
 
 @pytest.mark.parametrize("path", SITL_GT, ids=lambda p: p.stem)
