@@ -27,15 +27,17 @@ def test_contracts_cover_the_forbidden_edges():
     assert {"hil", "tools"} <= by_src[("firmware_sim",)]
     assert {"estimator", "firmware_sim"} <= by_src[("links",)]
     assert {"tools", "estimator"} <= by_src[("hil",)]
-    # issue 13: the layers, top to bottom, with links and estimator independent of each other
+    assert {"hil", "tools"} <= by_src[("replay",)]          # issue 14: a log, not the simulator, feeds it
+    # issue 13: the layers, top to bottom, with links and estimator independent of each other (and the
+    # simulator and the log replay side by side, issue 14)
     layers = [c["layers"] for c in cfg["contracts"] if c["type"] == "layers"]
-    assert ["tools", "hil", "firmware_sim", "links | estimator"] in layers
+    assert ["tools", "hil | replay", "firmware_sim", "links | estimator"] in layers
 
 
 def test_every_package_opens_with_a_docstring():
     import importlib
 
-    for pkg in ("estimator", "links", "firmware_sim", "hil", "tools"):
+    for pkg in ("estimator", "links", "firmware_sim", "hil", "replay", "tools"):
         doc = importlib.import_module(pkg).__doc__
         assert doc and len(doc.strip()) > 40, pkg
 
@@ -46,7 +48,7 @@ def test_ruff_is_clean():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-PACKAGES = ("estimator", "links", "firmware_sim", "hil", "tools")
+PACKAGES = ("estimator", "links", "firmware_sim", "hil", "replay", "tools")
 
 
 def _import_cycles(graph, modules) -> list[list[str]]:
