@@ -134,3 +134,26 @@ def test_cli_writes_the_run_columns_and_strict_json(tmp_path, capsys):
     head = (out / "estimate.csv").read_text().splitlines()[0]
     assert head.startswith("t_us,roll_deg,pitch_deg,yaw_deg,qw,qx,qy,qz,pn_m") and head.endswith("sigma_pd_m")
     assert (out / "reference.csv").read_text().splitlines()[0].endswith("vd_mps")
+
+
+def test_cli_filter_all_writes_one_compare_per_filter_and_the_table(tmp_path):
+    from tools.cli import main
+
+    _log(CUBE)
+    out = tmp_path / "all"
+    assert main(["replay", str(CUBE), "--filter", "all", "--out", str(out), "--quiet"]) == 0
+    rows = [ln for ln in (out / "compare.md").read_text().splitlines() if ln.startswith("| ") and "---" not in ln]
+    assert [r.split("|")[1].strip() for r in rows[1:]] == sorted(FILTERS)
+    for f in FILTERS:
+        c = json.loads((out / f / "compare.json").read_text())
+        assert c["filter"] == f and c["reference"] == "ekf2" and isinstance(c["roll_rms_deg"], float)
+
+
+def test_from_to_window_and_convergence(tmp_path):
+    log = _log(TAKEOFF)
+    r = replay(log, ReplayOptions(filter="eskf", from_s=5.0, to_s=20.0, convergence_s=8.0))
+    t0 = log.imu.t_us[0] - r.compare["inputs"]["time_origin_us"]
+    assert abs((r.t_us[0] - t0) * 1e-6 - 5.0) < 0.011 and abs((r.t_us[-1] - t0) * 1e-6 - 20.0) < 0.011
+    assert r.compare["window_s"][0] == 8.0 and 1100 <= r.compare["samples"] <= 1201
+    with pytest.raises(ValueError, match="--from"):
+        replay(log, ReplayOptions(filter="eskf", from_s=40.0))
