@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from firmware_sim.mav_params import write_param_file
+
 from .compare import quat_to_euler_deg
 
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
@@ -61,6 +63,7 @@ def write_replay(res, out_dir: Path, plot: bool = True) -> None:
                                 ref.get("v", _nan(n, 3))])
     write_csv(out_dir / "reference.csv", TRUTH_COLS, res.t_us, ref_rows)
     (out_dir / "compare.json").write_text(json.dumps(clean(res.compare), indent=1, allow_nan=False) + "\n")
+    write_param_file(out_dir / "params.txt", res.fw_report["telemetry"]["params"])
     if plot:
         write_overlay(res, out_dir / "attitude.png")
 

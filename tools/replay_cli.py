@@ -78,6 +78,8 @@ def _summary(c: dict, out: Path) -> None:
     print(f"  {c['filter']:6s} vs {c['reference']}: roll {c['roll_rms_deg']:.3f}°  pitch {c['pitch_rms_deg']:.3f}°  "
           f"yaw {c['yaw_rms_deg']:.3f}° RMS over {c['samples']} rows; "
           f"{c['speed']['x_log_time']:.0f}× log time; {out}")
+    for note in c["notes"]:
+        print(f"         note: {note}")
 
 
 def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
@@ -116,8 +118,6 @@ def cmd_replay(args) -> int:
         print(f"kfsitl replay: {Path(args.log).name}, IMU {log.imu.source} at {log.imu.rate_hz():.0f} Hz, "
               f"{(log.imu.t_us[-1] - log.imu.t_us[0]) * 1e-6:.1f} s; reference "
               f"{'groundtruth' if 'groundtruth' in log.attitude else log.onboard_name}")
-        for note in log.notes:
-            print(f"  note: {note}")
     t0 = time.time()
     compares = [_one(log, f, args, ekf2, ours, out / f if len(filters) > 1 else out, url) for f in filters]
     if len(filters) > 1:
