@@ -48,6 +48,10 @@ def test_auavx21_hand_moved_board_against_attitude_estimator_q(flt):
     assert c["no_gnss_aid"]["pseudo_measurements"] > 300
     if flt == "eskf":
         assert c["no_gnss_aid"]["aligned_without_gnss"]
+    # the hand motion (up to 3.3 rad/s) is in the log's first 6 s: score it too (measured: ESKF 0.59 / 0.85,
+    # MEKF 0.09 / 0.13)
+    m = replay(log, ReplayOptions(filter=flt, convergence_s=2.0)).compare
+    assert m["roll_rms_deg"] <= 1.5 and m["pitch_rms_deg"] <= 1.5, m
 
 
 ESKF15_CUBE = pytest.mark.xfail(strict=True, reason=(
