@@ -161,3 +161,38 @@ def test_from_to_window_and_convergence(tmp_path):
     assert r.compare["window_s"][0] == 8.0 and 1100 <= r.compare["samples"] <= 1201
     with pytest.raises(ValueError, match="--from"):
         replay(log, ReplayOptions(filter="eskf", from_s=40.0))
+
+
+def test_vehicle_imu_delta_angles_at_the_imu_rate_are_preferred(tmp_path):
+    """The shared logs record vehicle_imu at 2 Hz only (so sensor_combined is used). A copy of the CubeOrange
+    log whose vehicle_imu carries every sample as delta angle / velocity over ``delta_*_dt`` (µs), written
+    with pyulog's own writer, must be read from vehicle_imu and replay to the same attitude."""
+    import contextlib
+    import io
+
+    from pyulog import ULog
+
+    _log(CUBE)
+    with contextlib.redirect_stdout(io.StringIO()):
+        u = ULog(str(CUBE))
+    sc = u.get_dataset("sensor_combined").data
+    vi = next(d for d in u.data_list if d.name == "vehicle_imu" and d.multi_id == 0)
+    dt_us = np.asarray(sc["gyro_integral_dt"], np.uint32)
+    new = {k: np.zeros(len(dt_us), v.dtype) for k, v in vi.data.items()}
+    new["timestamp"] = (sc["timestamp"] + 500).astype(np.uint64)      # published 0.5 ms after the sample
+    new["timestamp_sample"] = sc["timestamp"].astype(np.uint64)
+    for i in range(3):
+        new[f"delta_angle[{i}]"] = (sc[f"gyro_rad[{i}]"] * dt_us * 1e-6).astype(np.float32)
+        new[f"delta_velocity[{i}]"] = (sc[f"accelerometer_m_s2[{i}]"] * dt_us * 1e-6).astype(np.float32)
+    new["delta_angle_dt"] = new["delta_velocity_dt"] = dt_us.astype(vi.data["delta_angle_dt"].dtype)
+    vi.data = new
+    path = tmp_path / "dense_vehicle_imu.ulg"
+    u.write_ulog(str(path))
+    log = read_log(path)
+    assert log.imu.source == "vehicle_imu" and len(log.imu) == len(dt_us)
+    g = np.column_stack([sc[f"gyro_rad[{i}]"] for i in range(3)])
+    assert np.allclose(log.imu.cols["gyro_rps"], g, atol=1e-6)
+    a = replay(log, ReplayOptions(filter="eskf")).compare
+    b = replay(_log(CUBE), ReplayOptions(filter="eskf")).compare
+    assert a["imu_source"] == "vehicle_imu" and b["imu_source"] == "sensor_combined"
+    assert abs(a["roll_rms_deg"] - b["roll_rms_deg"]) < 0.02 and abs(a["pitch_rms_deg"] - b["pitch_rms_deg"]) < 0.02
