@@ -36,6 +36,10 @@ MAG_REF_S = 1.0
 MIN_DELAY_US, DELAY_MARGIN_US = 150_000, 30_000
 
 
+class ReplayInputError(ValueError):
+    """Options that do not fit the log (e.g. a window past its end); ``str`` is one line."""
+
+
 @dataclass
 class ReplayOptions:
     filter: str = "eskf"
@@ -193,7 +197,7 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     t_from = t_imu0 + int(round(opts.from_s * 1e6))
     t_to = t_end_log if opts.to_s is None else min(t_end_log, t_imu0 + int(round(opts.to_s * 1e6)))
     if t_to <= t_from:
-        raise ValueError(f"--from {opts.from_s:g} s is at or after the end of the replayed window "
+        raise ReplayInputError(f"--from {opts.from_s:g} s is at or after the end of the replayed window "
                          f"({(t_to - t_imu0) * 1e-6:.1f} s of IMU data)")
     imu_rx = imu_port(log, t0, t_to)
     imu_rx.skip_before(t_from)

@@ -85,7 +85,7 @@ def test_cubeorange_static_every_filter_against_ekf2_with_gyro_bias(flt):
 
 
 @pytest.mark.parametrize("path", SITL_GT, ids=lambda p: p.stem)
-@pytest.mark.parametrize("flt", ["eskf", "mekf"])
+@pytest.mark.parametrize("flt", sorted(FILTERS))
 def test_sitl_logs_against_ground_truth_with_ekf2_beside(path, flt):
     log = _log(path)
     c = replay(log, ReplayOptions(filter=flt)).compare
@@ -93,7 +93,7 @@ def test_sitl_logs_against_ground_truth_with_ekf2_beside(path, flt):
     assert c["roll_rms_deg"] <= 0.5 and c["pitch_rms_deg"] <= 0.5, c
     e = c["ekf2_vs_reference"]
     assert e["samples"] > 100 and all(math.isfinite(e[k]) for k in ("roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg"))
-    if flt == "eskf":                                   # GNSS used: position against the ground truth
+    if flt != "mekf":                                   # GNSS used: position against the ground truth
         assert c["position_horizontal_rms_m"] < 0.5
 
 
@@ -196,3 +196,10 @@ def test_vehicle_imu_delta_angles_at_the_imu_rate_are_preferred(tmp_path):
     b = replay(_log(CUBE), ReplayOptions(filter="eskf")).compare
     assert a["imu_source"] == "vehicle_imu" and b["imu_source"] == "sensor_combined"
     assert abs(a["roll_rms_deg"] - b["roll_rms_deg"]) < 0.02 and abs(a["pitch_rms_deg"] - b["pitch_rms_deg"]) < 0.02
+
+
+def test_replay_is_deterministic():
+    log = _log(CUBE)
+    a, b = (replay(log, ReplayOptions(filter="eskf")) for _ in range(2))
+    assert np.array_equal(a.est["q"], b.est["q"], equal_nan=True)
+    assert np.array_equal(a.est["p"], b.est["p"], equal_nan=True)

@@ -119,3 +119,10 @@ def test_bad_params_file_is_one_error_line(tmp_path, capsys):
     rc = main(["replay", str(LOG), "--params", str(p), "--out", str(tmp_path / "out"), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "line 2" in err[0] and "EKF2_NOT_A_THING" in err[0], err
+
+
+@needs_log
+def test_window_past_the_end_of_the_log_is_one_error_line(tmp_path, capsys):
+    rc = main(["replay", str(LOG), "--from", "30", "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "--from 30" in err[0], err

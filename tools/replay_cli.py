@@ -84,7 +84,7 @@ def _summary(c: dict, out: Path) -> None:
 
 def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
     from replay.outputs import REPLAY_FILES, write_replay
-    from replay.run import ReplayOptions, replay
+    from replay.run import ReplayInputError, ReplayOptions, replay
     from tools.cli_common import prepare_out
     from tools.compile_notice import warm_kernels
     from tools.outputs import clean_out_dir
@@ -97,7 +97,7 @@ def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
                          tlog_path=out / "telemetry.tlog", realtime=args.realtime)
     try:
         res = replay(log, opts)
-    except ValueError as e:
+    except ReplayInputError as e:
         raise UsageError(str(e)) from None
     write_replay(res, out)
     if not args.quiet:
