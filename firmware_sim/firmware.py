@@ -48,8 +48,10 @@ from .health import Health
 from .input_log import InputLog
 from .latency import FusionWatch, LatencyProbe
 from .mav_params import ParamTable, specs_for, write_param_file
+from .no_gnss_aid import ConstantPositionAid
 from .scheduler import Scheduler
 from .state_log import StateLog
+from .static_align import StaticGyroBias
 from .telemetry import TelemetryTask
 from .tuning import Tuning, resolve
 
@@ -93,6 +95,8 @@ class FirmwareConfig:
     gnss_fuse_at_arrival: bool = False      # ablation: fixes taken as current at reception
     sensor_nominal_latency_us: int = 0      # stamps messages without a sample time: reception − this
     mav_type: int = MAV_TYPE_FIXED_WING     # the airframe's MAV_TYPE (HEARTBEAT, land-detector preset)
+    no_gnss_aid: bool = False               # no GNSS: align from accel + mag, constant-position aid (no_gnss_aid.py)
+    static_gyro_bias: bool = False          # a stationary start's mean gyro as the gyro-bias prior (static_align.py)
 
     def tuning(self) -> Tuning:
         """The parameters in effect at start, with their origins (before ``params``)."""
@@ -111,7 +115,9 @@ class Firmware:
         self.home = home = tuple(cfg.home)
         self.tuning = tuning = cfg.tuning()
         self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(tuning),
-                                       gnss_gm_fraction=tuning.values["gnss_gm_fraction"])
+                                       gnss_gm_fraction=tuning.values["gnss_gm_fraction"],
+                                       no_gnss_aid=ConstantPositionAid() if cfg.no_gnss_aid else None,
+                                       static_gyro_bias=StaticGyroBias() if cfg.static_gyro_bias else None)
         self._gnss_delay_ms = tuning.values["gnss_delay_ms"]
         self._fix_offset_us = tuning.fix_offset_us()     # 0 unless the GNSS delay is mistuned
         est.warmup()
