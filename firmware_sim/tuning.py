@@ -175,26 +175,32 @@ def isa_height_per_pa(alt_m: float) -> float:
 
 
 def _datasheet(profile: dict | None, home_alt_m: float, field_gauss: float) -> dict[str, float]:
-    """The values derived from the declared parts (a figure of 0 is not declared: left out)."""
-    if not profile:
-        return {}
-    imu, mag, baro, gnss = (profile[s] for s in ("imu", "mag", "baro", "gnss"))
+    """The values derived from the declared parts (a figure of 0 is not declared: left out). A section
+    the profile does not have is a part not declared (a replayed log declares only its GNSS delay)."""
+    profile = profile or {}
     sq12 = math.sqrt(12.0)
-    rate = imu["rate_hz"]
-    out = {
-        "gyro_noise_rps_rthz": _rss(imu["gyro_noise_dps_rthz"], imu.get("gyro_lsb_dps", 0.0) / sq12 / math.sqrt(rate))
-        * (math.pi / 180.0),
-        "accel_noise_mps2_rthz": _rss(imu["accel_noise_ug_rthz"] / 1e6,
-                                      imu.get("accel_lsb_mg", 0.0) / 1e3 / sq12 / math.sqrt(rate)) * G0,
-        "mag_noise_gauss": _rss(mag["noise_gauss"], mag.get("lsb_gauss", 0.0) / sq12,
-                                mag.get("soft_iron_sigma", 0.0) * field_gauss),
-        "baro_noise_m": _rss(baro.get("noise_m", 0.0),
-                             _rss(baro.get("noise_pa", 0.0), baro.get("lsb_pa", 0.0) / sq12)
-                             * isa_height_per_pa(home_alt_m)),
-        "gnss_delay_ms": float(gnss["latency_ms"]),
-        "gnss_gm_fraction": float(gnss["gm_variance_fraction"]),
-        "gnss_gm_tau_s": float(gnss["gm_tau_s"]),
-    }
+    out = {}
+    if "imu" in profile:
+        imu = profile["imu"]
+        rate = imu["rate_hz"]
+        out["gyro_noise_rps_rthz"] = _rss(imu["gyro_noise_dps_rthz"],
+                                          imu.get("gyro_lsb_dps", 0.0) / sq12 / math.sqrt(rate)) * (math.pi / 180.0)
+        out["accel_noise_mps2_rthz"] = _rss(imu["accel_noise_ug_rthz"] / 1e6,
+                                            imu.get("accel_lsb_mg", 0.0) / 1e3 / sq12 / math.sqrt(rate)) * G0
+    if "mag" in profile:
+        mag = profile["mag"]
+        out["mag_noise_gauss"] = _rss(mag["noise_gauss"], mag.get("lsb_gauss", 0.0) / sq12,
+                                      mag.get("soft_iron_sigma", 0.0) * field_gauss)
+    if "baro" in profile:
+        baro = profile["baro"]
+        out["baro_noise_m"] = _rss(baro.get("noise_m", 0.0),
+                                   _rss(baro.get("noise_pa", 0.0), baro.get("lsb_pa", 0.0) / sq12)
+                                   * isa_height_per_pa(home_alt_m))
+    gnss = profile.get("gnss") or {}
+    for key, name in (("gnss_delay_ms", "latency_ms"), ("gnss_gm_fraction", "gm_variance_fraction"),
+                      ("gnss_gm_tau_s", "gm_tau_s")):
+        if name in gnss:
+            out[key] = float(gnss[name])
     return {k: v for k, v in out.items() if v or k in ("gnss_delay_ms", "gnss_gm_fraction")}
 
 
