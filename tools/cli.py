@@ -14,6 +14,7 @@ import os
 import sys
 from pathlib import Path
 
+from tools.campaign_cli import add_campaign_parser, cmd_campaign
 from tools.cli_common import (
     Parser,
     UsageError,
@@ -144,6 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_profile(sub, FILTERS)
     _add_allan(sub)
     _add_bench(sub)
+    add_campaign_parser(sub)      # tools/campaign_cli.py
     from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
 
     add_info_commands(sub)
@@ -174,6 +176,8 @@ def _dispatch(args) -> int:
         return cmd_run(args)
     if args.cmd == "scenarios":
         return cmd_scenarios(args)
+    if args.cmd == "campaign":
+        return cmd_campaign(args)
     if args.cmd == "profile":
         from tools.profile import cmd_profile
 

@@ -1,0 +1,164 @@
+"""Monte Carlo campaigns on Dask distributed: every filter on the same flights, a laptop or a cluster.
+
+``run_campaign(spec, out, ...)`` expands the spec (tools/campaign_spec.py) into tasks, one per
+(scenario, overrides, seed), and submits each to Dask: a ``LocalCluster`` (processes, one thread each,
+K workers, K = CPUs by default) or an existing scheduler (``scheduler="tcp://HOST:8786"``; the same
+code path). A task runs the plant once and every (filter, dtype) on its recorded stream
+(tools/campaign_task.py). Results are collected as they finish (``distributed.as_completed``) and
+stored at once (tools/campaign_store.py), so Ctrl-C loses no finished run and ``resume`` skips them.
+A task that dies (a worker lost) records each of its runs as failed; the others complete. At the end
+the rows of every run of the spec go to runs.parquet, and campaign.json, campaign.md and the PNGs are
+made from them (tools/campaign_summary.py, tools/campaign_plots.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import sys
+import time
+from pathlib import Path
+
+from tools.campaign_spec import CampaignSpec, code_version, expand
+from tools.campaign_store import ResultStore, write_parquet
+
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "NUMBA_NUM_THREADS": "1"}
+
+
+class CampaignError(RuntimeError):
+    """The campaign cannot start (no scheduler at the address, ...); ``str`` is one line."""
+
+
+class _Progress:
+    """A rich progress bar on stdout: done, failed, remaining and the ETA; None-safe when silent."""
+
+    def __init__(self, total: int, done: int, enabled: bool):
+        self.done, self.failed, self.total = done, 0, total
+        self._bar = None
+        if enabled:
+            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+            self._bar = Progress(TextColumn("campaign"), BarColumn(),
+                                 TextColumn("{task.fields[done]} done, {task.fields[failed]} failed, "
+                                            "{task.fields[left]} remaining"),
+                                 TextColumn("ETA"), TimeRemainingColumn())
+            self._id = self._bar.add_task("runs", total=total, completed=done, done=done, failed=0,
+                                          left=total - done)
+            self._bar.start()
+
+    def add(self, ok: bool) -> None:
+        self.done += ok
+        self.failed += not ok
+        if self._bar is not None:
+            self._bar.update(self._id, advance=1, done=self.done, failed=self.failed,
+                             left=self.total - self.done - self.failed)
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+
+
+def _client(workers: int | None, scheduler: str | None):
+    """(client, cluster or None): the given scheduler, else a LocalCluster of processes, 1 thread each."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is not None:
+        try:
+            return Client(scheduler, timeout="10s"), None
+        except (OSError, TimeoutError, ValueError) as e:
+            raise CampaignError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: "
+                                f"{(str(e).splitlines() or [''])[0]})") from None
+    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
+                           dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR, env=WORKER_ENV)
+    return Client(cluster), cluster
+
+
+def _failed_rows(task, err: str) -> list[dict]:
+    from tools.campaign_task import _identity
+
+    return [{"row": {**_identity(task, f, dt, key), "ok": False, "error": err, "error_traceback": None,
+                     "plant_shared": False, "wall_s": None, "cpu_s": None}, "series": None}
+            for f, dt, key in task.runs]
+
+
+def _submit_and_collect(client, todo: list, store: ResultStore, progress: _Progress) -> None:
+    from distributed import as_completed
+
+    from tools.campaign_task import run_task
+
+    futures = {client.submit(run_task, t, key=f"kfsitl-campaign-{t.runs[0][2]}", pure=False): t for t in todo}
+    try:
+        for fut in as_completed(futures):
+            task = futures[fut]
+            if fut.status == "finished":
+                results = fut.result()
+            else:
+                exc = fut.exception()
+                results = _failed_rows(task, f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
+            for r in results:
+                store.put(r["row"], r["series"])
+                progress.add(bool(r["row"]["ok"]))
+            fut.release()
+    finally:
+        for fut in futures:
+            if not fut.done():
+                fut.cancel()
+
+
+def _warm_local(spec: CampaignSpec, quiet: bool) -> None:
+    """Compile (or load) every (filter, dtype) once here, so local workers load from numba's cache."""
+    from tools.compile_notice import warm_kernels
+
+    for f in spec.filters:
+        for dt in spec.dtypes:
+            warm_kernels(f, dt, quiet=quiet)
+
+
+def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, scheduler: str | None = None,
+                 resume: bool = False, quiet: bool = False) -> dict:
+    """Run (or finish, with ``resume``) the campaign into ``out``; returns campaign.json's content.
+
+    KeyboardInterrupt is re-raised after the finished runs are stored and the cluster is closed.
+    """
+    from tools.campaign_plots import write_figures
+    from tools.campaign_summary import summarise, write_markdown
+
+    wall0 = time.perf_counter()
+    code = code_version()
+    tasks = expand(spec, code)
+    store = ResultStore(out)
+    store.prepare(resume)
+    done = store.done_keys() if resume else set()
+    todo = [dataclasses.replace(t, runs=tuple(r for r in t.runs if r[2] not in done)) for t in tasks]
+    todo = [t for t in todo if t.runs]
+    total = spec.n_runs()
+    skipped = sum(1 for t in tasks for r in t.runs if r[2] in done)
+    if not quiet:
+        where = scheduler or f"a local cluster of {workers or os.cpu_count()} worker processes"
+        print(f"kfsitl campaign: {spec.name}: {total} runs ({len(tasks)} plant runs), "
+              f"{skipped} done already, on {where}, out {out}", flush=True)
+    if todo:
+        if scheduler is None:
+            _warm_local(spec, quiet)
+        client, cluster = _client(workers, scheduler)
+        progress = _Progress(total, skipped, enabled=not quiet and sys.stdout.isatty())
+        try:
+            _submit_and_collect(client, todo, store, progress)
+        finally:
+            progress.close()
+            client.close(timeout=10)
+            if cluster is not None:
+                cluster.close(timeout=10)
+    rows = [store.row(key) for t in tasks for _, _, key in t.runs]
+    rows = [r for r in rows if r is not None]
+    write_parquet(rows, Path(out) / "runs.parquet")
+    doc = summarise(spec, rows, store, code, wall_s=time.perf_counter() - wall0, resumed=skipped)
+    write_markdown(doc, Path(out) / "campaign.md")
+    doc["figures"] = write_figures(spec, rows, store, Path(out))
+    from tools.report import _clean
+
+    (Path(out) / "campaign.json").write_text(json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
+    return doc
