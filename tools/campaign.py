@@ -129,29 +129,34 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     wall0 = time.perf_counter()
     code = code_version()
     tasks = expand(spec, code)
-    store = ResultStore(out)
-    store.prepare(resume)
-    done = store.done_keys() if resume else set()
-    todo = [dataclasses.replace(t, runs=tuple(r for r in t.runs if r[2] not in done)) for t in tasks]
-    todo = [t for t in todo if t.runs]
-    total = spec.n_runs()
-    skipped = sum(1 for t in tasks for r in t.runs if r[2] in done)
-    if not quiet:
-        where = scheduler or f"a local cluster of {workers or os.cpu_count()} worker processes"
-        print(f"kfsitl campaign: {spec.name}: {total} runs ({len(tasks)} plant runs), "
-              f"{skipped} done already, on {where}, out {out}", flush=True)
-    if todo:
-        if scheduler is None:
-            _warm_local(spec, quiet)
-        client, cluster = _client(workers, scheduler)
-        progress = _Progress(total, skipped, enabled=not quiet and sys.stdout.isatty())
-        try:
-            _submit_and_collect(client, todo, store, progress)
-        finally:
-            progress.close()
+    # an existing cluster is joined first: a bad address fails before the out folder is touched
+    client, cluster = _client(workers, scheduler) if scheduler is not None else (None, None)
+    try:
+        store = ResultStore(out)
+        store.prepare(resume)
+        done = store.done_keys() if resume else set()
+        todo = [dataclasses.replace(t, runs=tuple(r for r in t.runs if r[2] not in done)) for t in tasks]
+        todo = [t for t in todo if t.runs]
+        total = spec.n_runs()
+        skipped = sum(1 for t in tasks for r in t.runs if r[2] in done)
+        if not quiet:
+            where = scheduler or f"a local cluster of {workers or os.cpu_count()} worker processes"
+            print(f"kfsitl campaign: {spec.name}: {total} runs ({len(todo)} plant runs to do), "
+                  f"{skipped} done already, on {where}, out {out}", flush=True)
+        if todo:
+            if client is None:
+                _warm_local(spec, quiet)
+                client, cluster = _client(workers, None)
+            progress = _Progress(total, skipped, enabled=not quiet and sys.stdout.isatty())
+            try:
+                _submit_and_collect(client, todo, store, progress)
+            finally:
+                progress.close()
+    finally:
+        if client is not None:
             client.close(timeout=10)
-            if cluster is not None:
-                cluster.close(timeout=10)
+        if cluster is not None:
+            cluster.close(timeout=10)
     rows = [store.row(key) for t in tasks for _, _, key in t.runs]
     rows = [r for r in rows if r is not None]
     write_parquet(rows, Path(out) / "runs.parquet")

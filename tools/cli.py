@@ -56,6 +56,10 @@ BENCH_TARGETS = {
              "Run the default scenario as `kfsitl run` does, with the CLI's defaults (default link mapping, and "
              "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
              "loop's host time (60 s runs; 10 s with --quick)."),
+    "campaign": ("campaign cost: five filters on a shared plant vs one ESKF run, 1 vs 2 workers",
+                 "CPU seconds of five filters (eskf, eskf15, iekf, inekf, mekf) on one (scenario, seed) with the "
+                 "plant run once, against one ESKF run and five full runs; wall time of a campaign on 1 and 2 "
+                 "local workers (speedup), sim-seconds per wall-second and runs per hour (tools/bench_campaign.py)."),
 }
 
 
@@ -199,6 +203,10 @@ def _dispatch(args) -> int:
         from tools.bench_sitl import run_bench_sitl
 
         return run_bench_sitl(args.json, quick=args.quick)
+    if args.cmd == "bench" and args.what == "campaign":
+        from tools.bench_campaign import run_bench_campaign
+
+        return run_bench_campaign(args.json, quick=args.quick)
     if args.cmd == "bench" and args.what == "links":
         from tools.bench_links import run_bench_links
 

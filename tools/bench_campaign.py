@@ -1,0 +1,102 @@
+"""``kfsitl bench campaign``: what a campaign costs and how it scales.
+
+Every run as a campaign runs it: no telemetry socket, no zenoh, the plant inline, so one worker is one core.
+
+* ``filters_shared_plant``: one (scenario, seed) through five filters (eskf, eskf15, iekf, inekf, mekf) as a
+  campaign task does (the plant once, the other four on its recorded stream), in process CPU seconds,
+  against one ESKF run and against five full runs (each with its own plant). Target: ≤ 3.2× one ESKF run.
+* ``workers``: the same campaign (cruise × eskf × several seeds) on a local cluster of 1 and of 2 workers:
+  wall time of each (the speedup; target ≥ 1.7× on 2 cores) and the CPU seconds spent in runs, with the
+  host's load average (the host is shared: a loaded host cannot give 2 workers two cores).
+* throughput of the 2-worker campaign: simulated seconds per wall second and runs per hour.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+FIVE = ("eskf", "eskf15", "iekf", "inekf", "mekf")
+
+
+def _cpu(fn) -> tuple[float, object]:
+    c0 = time.process_time()
+    out = fn()
+    return time.process_time() - c0, out
+
+
+def bench_filters(duration_s: float, seed: int = 1) -> dict:
+    """CPU seconds: one ESKF run, five full runs, and one task of five filters on a shared plant."""
+    from hil.run import RunConfig, run
+    from tools.campaign_spec import expand, spec_from_flags
+    from tools.campaign_task import run_task
+    from tools.compile_notice import warm_kernels
+
+    for f in FIVE:
+        warm_kernels(f, "float64", quiet=True)
+    spec = spec_from_flags("cruise", ",".join(FIVE), str(seed), None)
+    spec.duration_s = duration_s
+    sc = spec.scenarios[0].scenario
+
+    def direct(f):
+        return run(RunConfig(scenario=sc, filter=f, seed=seed, duration_s=duration_s, mavlink_out=None,
+                             quiet=True, plant="inline"))
+    full = {f: _cpu(lambda f=f: direct(f))[0] for f in FIVE}
+    task = expand(spec, "bench")[0]
+    shared_s, results = _cpu(lambda: run_task(task))
+    failed = [r["row"]["error"] for r in results if not r["row"]["ok"]]
+    if failed:
+        raise RuntimeError(f"bench campaign: a run failed: {failed[0]}")
+    per_run = {r["row"]["filter"]: r["row"]["cpu_s"] for r in results}
+    one = full["eskf"]
+    return {"duration_s": duration_s, "eskf_run_cpu_s": one, "five_full_runs_cpu_s": sum(full.values()),
+            "five_filters_shared_plant_cpu_s": shared_s, "per_filter_cpu_s_shared": per_run,
+            "per_filter_cpu_s_full": full,
+            "ratio_shared_vs_one_eskf": shared_s / one, "ratio_full_vs_one_eskf": sum(full.values()) / one,
+            "target_ratio": 3.2}
+
+
+def bench_workers(duration_s: float, seeds: str) -> dict:
+    from tools.campaign import run_campaign
+    from tools.campaign_spec import spec_from_flags
+
+    out = {"seeds": seeds, "duration_s": duration_s, "load_avg_before": os.getloadavg()[0]}
+    for k in (1, 2):
+        spec = spec_from_flags("cruise", "eskf", seeds, None)
+        spec.duration_s = duration_s
+        with tempfile.TemporaryDirectory(prefix="kfsitl-bench-campaign-") as tmp:
+            w0 = time.perf_counter()
+            doc = run_campaign(spec, Path(tmp), workers=k, quiet=True)
+            wall = time.perf_counter() - w0
+        t = doc["totals"]
+        out[f"workers_{k}"] = {"wall_s": wall, "runs_cpu_s": t["runs_cpu_s"], "runs": doc["runs"],
+                               "failed": doc["failed"], "sim_s_per_wall_s": t["sim_s"] / wall,
+                               "runs_per_hour": doc["runs"] * 3600.0 / wall}
+    out["load_avg_after"] = os.getloadavg()[0]
+    out["speedup_2_vs_1"] = out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"]
+    out["target_speedup"] = 1.7
+    return out
+
+
+def run_bench_campaign(json_path: str | None, quick: bool = False) -> int:
+    dur = 10.0 if quick else 60.0
+    f = bench_filters(dur)
+    print(f"five filters on one (cruise, seed 1), {dur:g} s, CPU s: one ESKF run {f['eskf_run_cpu_s']:.2f}; "
+          f"five full runs {f['five_full_runs_cpu_s']:.2f} ({f['ratio_full_vs_one_eskf']:.2f}×); "
+          f"shared plant {f['five_filters_shared_plant_cpu_s']:.2f} ({f['ratio_shared_vs_one_eskf']:.2f}×, "
+          f"target ≤ {f['target_ratio']}×)")
+    print("  per filter (shared plant): " + ", ".join(f"{k} {v:.2f}" for k, v in f["per_filter_cpu_s_shared"].items()))
+    w = bench_workers(10.0 if quick else 30.0, "1-4" if quick else "1-8")
+    for k in (1, 2):
+        r = w[f"workers_{k}"]
+        print(f"{k} worker{'s' if k > 1 else ''}: {r['runs']} runs in {r['wall_s']:.1f} s wall "
+              f"({r['runs_cpu_s']:.1f} CPU s in runs), {r['sim_s_per_wall_s']:.1f} sim-s per wall-s, "
+              f"{r['runs_per_hour']:.0f} runs/hour")
+    print(f"speedup 2 vs 1 workers: {w['speedup_2_vs_1']:.2f}× (target ≥ {w['target_speedup']}×; load average "
+          f"{w['load_avg_before']:.2f} before, {w['load_avg_after']:.2f} after, on {os.cpu_count()} CPUs)")
+    if json_path:
+        Path(json_path).write_text(json.dumps({"filters_shared_plant": f, "workers": w}, indent=1) + "\n")
+    return 0
