@@ -106,7 +106,7 @@ def _identity(task, filt: str, dtype: str, key: str) -> dict:
 
     return {"scenario": task.scenario.name, "filter": filt, "seed": int(task.seed), "dtype": dtype,
             "overrides": override_label(task.overrides), "overrides_json": json.dumps(task.overrides, sort_keys=True),
-            "key": key, "task": int(task.index)}
+            "key": key}
 
 
 def run_task(task) -> list[dict]:
