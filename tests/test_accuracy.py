@@ -1,7 +1,9 @@
 """Accuracy of the estimators on the default scenario with the default sensor profile.
 
-Seeds 1-30, RMSE after ``convergence_s`` (issue 3's table). Each run is the full SITL loop
-(JSBSim, sensors, links, scheduler), in this process so the kernels are compiled once.
+Seeds 1-30, RMSE after ``convergence_s`` (issue 3's table), ANEES over the 10 Hz epochs after it (issue 4).
+The ESKF and the InEKF fly the same 30 flights as one campaign (tools/campaign.py, a local Dask cluster):
+each seed's plant runs once and both filters see its recorded sensor stream. The RTS test needs each run's
+filter history, so it runs its 10 seeds in this process (tools/seeds.py).
 """
 
 from __future__ import annotations
@@ -9,17 +11,29 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tools.seeds import anees, run_seeds, summarise
+from tools.seeds import run_seeds
 
 
 @pytest.fixture(scope="module")
-def eskf30_rows():
-    return run_seeds("cruise", "eskf", range(1, 31), smooth_seeds=range(1, 11))
+def cruise30(tmp_path_factory) -> dict:
+    """campaign.json's groups of cruise × (eskf, inekf) × seeds 1-30, by filter."""
+    from tools.campaign import run_campaign
+    from tools.campaign_spec import spec_from_flags
+
+    out = tmp_path_factory.mktemp("accuracy-campaign")
+    doc = run_campaign(spec_from_flags("cruise", "eskf,inekf", "1-30", None), out, quiet=True)
+    assert doc["failed"] == 0, doc["failures"]
+    return {g["filter"]: g for g in doc["groups"]}
 
 
 @pytest.fixture(scope="module")
-def eskf30(eskf30_rows):
-    return summarise(eskf30_rows)
+def eskf30(cruise30) -> dict:
+    return cruise30["eskf"]["rmse"]
+
+
+@pytest.fixture(scope="module")
+def eskf10_smoothed_rows():
+    return run_seeds("cruise", "eskf", range(1, 11), smooth_seeds=range(1, 11))
 
 
 @pytest.mark.timeout(1800)
@@ -57,21 +71,21 @@ def test_float32_600s_is_healthy_and_matches_float64(tmp_path):
 
 
 @pytest.mark.timeout(1800)
-def test_inekf_within_5_percent_of_eskf_over_30_seeds(eskf30):
-    inekf = summarise(run_seeds("cruise", "inekf", range(1, 31)))
+def test_inekf_within_5_percent_of_eskf_over_30_seeds(cruise30, eskf30):
+    inekf = cruise30["inekf"]["rmse"]
     print("InEKF over 30 seeds:", inekf)
     for ax in ("roll", "pitch", "yaw"):
         assert inekf[ax]["median"] <= 1.05 * eskf30[ax]["median"], ax
 
 
 @pytest.mark.timeout(1800)
-def test_eskf_anees_inside_95_percent_bounds_over_30_seeds(eskf30_rows):
+def test_eskf_anees_inside_95_percent_bounds_over_30_seeds(cruise30):
     """Issue 4: ANEES of the default ESKF, 30 seeds, 10 Hz epochs in 5–60 s, per subset.
 
     The horizon state and its covariance are compared with the truth at the horizon time
     (tools/nees.py); the bounds are two-sided 95 % χ² for N = 30.
     """
-    a = anees(eskf30_rows)
+    a = cruise30["eskf"]["anees"]
     print("ESKF ANEES over 30 seeds:", a)
     expect = {"9dof": (9, 7.55, 10.58), "core15": (15, 13.10, 17.02), "full": (22, 19.69, 24.44)}
     for subset, (dof, lo, hi) in expect.items():
@@ -82,9 +96,9 @@ def test_eskf_anees_inside_95_percent_bounds_over_30_seeds(eskf30_rows):
         assert r["epochs_inside"] >= 0.80, (subset, r)
 
 
-def test_rts_smoothed_rmse_below_filtered_median_over_10_seeds(eskf30_rows):
+def test_rts_smoothed_rmse_below_filtered_median_over_10_seeds(eskf10_smoothed_rows):
     """Issue 4: the manifold RTS over a replay of each run's inputs beats the filter (seeds 1–10)."""
-    rows = [r for r in eskf30_rows if "smoothed" in r]
+    rows = [r for r in eskf10_smoothed_rows if "smoothed" in r]
     assert len(rows) == 10
 
     def med(get):

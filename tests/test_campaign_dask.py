@@ -252,3 +252,79 @@ def test_rejected_override_fails_its_runs_and_compare_flags_3x_gyro_noise(main_c
     run_campaign(spec, tmp_path / "gyro3", workers=2, quiet=True)
     cmp = compare(str(out_local), str(tmp_path / "gyro3"), alpha=0.2)
     assert any(m["filter"] == "eskf" and m["scenario"] == "cruise" for m in cmp["moved"])
+
+
+def _on_a_terminal(args: list[str], timeout: float = 600) -> tuple[int, str]:
+    """Run the CLI with stdout on a pseudo-terminal; (exit code, what it printed there)."""
+    import pty
+    import select
+
+    master, slave = pty.openpty()
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], cwd=ROOT, stdout=slave, stderr=subprocess.PIPE,
+                         env=dict(os.environ, MPLBACKEND="Agg", COLUMNS="120"), start_new_session=True)
+    os.close(slave)
+    chunks, deadline = [], time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([master], [], [], 0.5)
+            if r:
+                try:
+                    data = os.read(master, 65536)
+                except OSError:             # the child closed the terminal
+                    break
+                if not data:
+                    break
+                chunks.append(data)
+            elif p.poll() is not None:
+                break
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        os.close(master)
+    return p.returncode, b"".join(chunks).decode(errors="replace")
+
+
+@pytest.mark.timeout(600)
+def test_progress_bar_on_a_terminal_and_silent_with_quiet(tmp_path):
+    args = ["campaign", "--scenarios", "cruise", "--filters", "eskf", "--duration", "3", "--workers", "1"]
+    rc, text = _on_a_terminal([*args, "--seeds", "1", "--out", str(tmp_path / "a")])
+    assert rc == 0, text
+    assert "━" in text and "1 done, 0 failed, 0 remaining" in text and "ETA" in text
+    rc, text = _on_a_terminal([*args, "--seeds", "2", "--out", str(tmp_path / "b"), "--quiet"])
+    assert rc == 0 and text.strip() == "", text
+    assert len(read_parquet(tmp_path / "b" / "runs.parquet")) == 1
+
+
+@pytest.mark.timeout(600)
+def test_campaign_metrics_and_anees_equal_the_serial_seed_loop(main_campaign):
+    """Cross-check against tools/seeds.py (direct runs in this process, its own ANEES): the campaign API can
+    replace it (the accuracy and ANEES tests' migration)."""
+    from tools.campaign_summary import group_anees
+    from tools.seeds import anees, run_seeds
+
+    out, _ = main_campaign
+    serial = run_seeds("cruise", "eskf", [1, 2], duration_s=DURATION_S)
+    rows = [r for r in read_parquet(out / "runs.parquet")
+            if r["scenario"] == "cruise" and r["filter"] == "eskf" and r["seed"] in (1, 2)]
+    rows.sort(key=lambda r: r["seed"])
+    for s, r in zip(serial, rows, strict=True):
+        assert s["seed"] == r["seed"]
+        for ax in ("roll", "pitch", "yaw"):
+            assert r[f"attitude_rmse_deg.{ax}"] == s["attitude_rmse_deg"][ax]
+        assert r["position_rmse_m.horizontal"] == s["position_rmse_m"]["horizontal"]
+    ours, theirs = group_anees(rows, ResultStore(out)), anees(serial)
+    for subset in ("9dof", "core15", "full"):
+        assert ours[subset] == pytest.approx(theirs[subset], rel=1e-12), subset
+
+
+@pytest.mark.timeout(600)
+def test_bench_campaign_filters_case_shape():
+    """The bench's shared-plant case runs (its figures are measured by `kfsitl bench campaign`, not asserted)."""
+    from tools.bench_campaign import FIVE, bench_filters
+
+    f = bench_filters(5.0)
+    assert set(f["per_filter_cpu_s_shared"]) == set(FIVE) == set(f["per_filter_cpu_s_full"])
+    assert f["eskf_run_cpu_s"] > 0 and f["five_filters_shared_plant_cpu_s"] > 0
+    assert f["ratio_shared_vs_one_eskf"] == f["five_filters_shared_plant_cpu_s"] / f["eskf_run_cpu_s"]

@@ -9,6 +9,9 @@ Every run as a campaign runs it: no telemetry socket, no zenoh, the plant inline
   wall time of each (the speedup; target ≥ 1.7× on 2 cores) and the CPU seconds spent in runs, with the
   host's load average (the host is shared: a loaded host cannot give 2 workers two cores).
 * throughput of the 2-worker campaign: simulated seconds per wall second and runs per hour.
+Wall times are from the first task submitted to the last result (``runs_wall_s``), so that the cluster's
+start-up and the summary (figures), paid once per campaign, do not dilute the speedup; the whole
+campaign's figure is given too.
 """
 
 from __future__ import annotations
@@ -72,11 +75,14 @@ def bench_workers(duration_s: float, seeds: str) -> dict:
             doc = run_campaign(spec, Path(tmp), workers=k, quiet=True)
             wall = time.perf_counter() - w0
         t = doc["totals"]
-        out[f"workers_{k}"] = {"wall_s": wall, "runs_cpu_s": t["runs_cpu_s"], "runs": doc["runs"],
-                               "failed": doc["failed"], "sim_s_per_wall_s": t["sim_s"] / wall,
-                               "runs_per_hour": doc["runs"] * 3600.0 / wall}
+        rw = t["runs_wall_s"]
+        out[f"workers_{k}"] = {"wall_s": wall, "runs_wall_s": rw, "runs_cpu_s": t["runs_cpu_s"], "runs": doc["runs"],
+                               "failed": doc["failed"], "sim_s_per_wall_s": t["sim_s"] / rw,
+                               "runs_per_hour": doc["runs"] * 3600.0 / rw,
+                               "cores_busy": t["runs_cpu_s"] / rw}
     out["load_avg_after"] = os.getloadavg()[0]
-    out["speedup_2_vs_1"] = out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"]
+    out["speedup_2_vs_1"] = out["workers_1"]["runs_wall_s"] / out["workers_2"]["runs_wall_s"]
+    out["speedup_2_vs_1_whole_campaign"] = out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"]
     out["target_speedup"] = 1.7
     return out
 
@@ -92,10 +98,12 @@ def run_bench_campaign(json_path: str | None, quick: bool = False) -> int:
     w = bench_workers(10.0 if quick else 30.0, "1-4" if quick else "1-8")
     for k in (1, 2):
         r = w[f"workers_{k}"]
-        print(f"{k} worker{'s' if k > 1 else ''}: {r['runs']} runs in {r['wall_s']:.1f} s wall "
-              f"({r['runs_cpu_s']:.1f} CPU s in runs), {r['sim_s_per_wall_s']:.1f} sim-s per wall-s, "
-              f"{r['runs_per_hour']:.0f} runs/hour")
-    print(f"speedup 2 vs 1 workers: {w['speedup_2_vs_1']:.2f}× (target ≥ {w['target_speedup']}×; load average "
+        print(f"{k} worker{'s' if k > 1 else ''}: {r['runs']} runs in {r['runs_wall_s']:.1f} s wall from the first "
+              f"task to the last result ({r['wall_s']:.1f} s with cluster start and summary; "
+              f"{r['runs_cpu_s']:.1f} CPU s in runs: {r['cores_busy']:.2f} cores busy), "
+              f"{r['sim_s_per_wall_s']:.1f} sim-s per wall-s, {r['runs_per_hour']:.0f} runs/hour")
+    print(f"speedup 2 vs 1 workers: {w['speedup_2_vs_1']:.2f}× on the runs "
+          f"({w['speedup_2_vs_1_whole_campaign']:.2f}× whole campaign; target ≥ {w['target_speedup']}×; load average "
           f"{w['load_avg_before']:.2f} before, {w['load_avg_after']:.2f} after, on {os.cpu_count()} CPUs)")
     if json_path:
         Path(json_path).write_text(json.dumps({"filters_shared_plant": f, "workers": w}, indent=1) + "\n")

@@ -129,6 +129,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     wall0 = time.perf_counter()
     code = code_version()
     tasks = expand(spec, code)
+    runs_wall_s = 0.0
     # an existing cluster is joined first: a bad address fails before the out folder is touched
     client, cluster = _client(workers, scheduler) if scheduler is not None else (None, None)
     try:
@@ -148,10 +149,12 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
                 _warm_local(spec, quiet)
                 client, cluster = _client(workers, None)
             progress = _Progress(total, skipped, enabled=not quiet and sys.stdout.isatty())
+            t_runs = time.perf_counter()
             try:
                 _submit_and_collect(client, todo, store, progress)
             finally:
                 progress.close()
+            runs_wall_s = time.perf_counter() - t_runs
     finally:
         if client is not None:
             client.close(timeout=10)
@@ -160,7 +163,8 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     rows = [store.row(key) for t in tasks for _, _, key in t.runs]
     rows = [r for r in rows if r is not None]
     write_parquet(rows, Path(out) / "runs.parquet")
-    doc = summarise(spec, rows, store, code, wall_s=time.perf_counter() - wall0, resumed=skipped)
+    doc = summarise(spec, rows, store, code, wall_s=time.perf_counter() - wall0, resumed=skipped,
+                    runs_wall_s=runs_wall_s)
     write_markdown(doc, Path(out) / "campaign.md")
     doc["figures"] = write_figures(spec, rows, store, Path(out))
     from tools.report import _clean

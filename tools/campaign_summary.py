@@ -99,7 +99,10 @@ def _group(rows: list[dict], store) -> dict:
     }
 
 
-def summarise(spec, rows: list[dict], store, code: str, wall_s: float, resumed: int = 0) -> dict:
+def summarise(spec, rows: list[dict], store, code: str, wall_s: float, resumed: int = 0,
+              runs_wall_s: float | None = None) -> dict:
+    """campaign.json's content; ``wall_s`` is the whole campaign's wall time, ``runs_wall_s`` the part from the
+    first task submitted to the last result (no cluster start-up, no summary)."""
     groups: dict = {}
     for r in rows:
         groups.setdefault(group_key(r), []).append(r)
@@ -115,7 +118,7 @@ def summarise(spec, rows: list[dict], store, code: str, wall_s: float, resumed: 
         "failures": [{"scenario": r["scenario"], "filter": r["filter"], "seed": r["seed"], "dtype": r["dtype"],
                       "overrides": r["overrides"], "key": r["key"], "error": r.get("error")}
                      for r in rows if not r.get("ok")],
-        "totals": {"wall_s": wall_s, "runs_cpu_s": cpu_s, "sim_s": sim_s,
+        "totals": {"wall_s": wall_s, "runs_wall_s": runs_wall_s, "runs_cpu_s": cpu_s, "sim_s": sim_s,
                    "sim_s_per_wall_s": sim_s / wall_s if wall_s > 0 and not resumed else None,
                    "runs_per_hour": ran * 3600.0 / wall_s if wall_s > 0 else None},
     }
