@@ -72,7 +72,7 @@ def _client(workers: int | None, scheduler: str | None):
             raise CampaignError(f"--scheduler {scheduler}: cannot connect ({type(e).__name__}: "
                                 f"{(str(e).splitlines() or [''])[0]})") from None
     cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                           dashboard_address=None, memory_limit=0, silence_logs=logging.ERROR, env=WORKER_ENV)
+                           dashboard_address=":0", memory_limit=0, silence_logs=logging.CRITICAL, env=WORKER_ENV)
     return Client(cluster), cluster
 
 
@@ -84,24 +84,42 @@ def _failed_rows(task, err: str) -> list[dict]:
             for f, dt, key in task.runs]
 
 
+def _store_results(fut, task, store: ResultStore, progress: _Progress) -> None:
+    if fut.status == "finished":
+        results = fut.result()
+    else:                                   # the task itself died (a worker lost, ...): each of its runs failed
+        exc = fut.exception()
+        results = _failed_rows(task, f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
+    for r in results:
+        store.put(r["row"], r["series"])
+        progress.add(bool(r["row"]["ok"]))
+    fut.release()
+
+
 def _submit_and_collect(client, todo: list, store: ResultStore, progress: _Progress) -> None:
+    """Submit every task and store each result as it arrives.
+
+    Ctrl-C while collecting is taken as a request (tools/interrupt.StopOnCtrlC, checked between results, so
+    it never lands inside Dask's client calls): the results in hand are stored, then KeyboardInterrupt is
+    raised; a second Ctrl-C aborts at once.
+    """
     from distributed import as_completed
 
     from tools.campaign_task import run_task
+    from tools.interrupt import StopOnCtrlC
 
     futures = {client.submit(run_task, t, key=f"kfsitl-campaign-{t.runs[0][2]}", pure=False): t for t in todo}
+    ac = as_completed(futures)
     try:
-        for fut in as_completed(futures):
-            task = futures[fut]
-            if fut.status == "finished":
-                results = fut.result()
-            else:
-                exc = fut.exception()
-                results = _failed_rows(task, f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
-            for r in results:
-                store.put(r["row"], r["series"])
-                progress.add(bool(r["row"]["ok"]))
-            fut.release()
+        with StopOnCtrlC() as ctrl_c:
+            while not ac.is_empty():
+                if ctrl_c.requested():
+                    raise KeyboardInterrupt
+                batch = ac.next_batch(block=False)
+                if not batch:
+                    time.sleep(0.1)
+                for fut in batch:
+                    _store_results(fut, futures[fut], store, progress)
     finally:
         for fut in futures:
             if not fut.done():

@@ -1,6 +1,7 @@
 """Run one scenario over many seeds in this process (warm kernels): RMSE summary and ANEES.
 
-A plain loop for accuracy and consistency checks; the campaign tool of a later issue builds on it.
+A plain serial loop (direct runs, the RTS smoother on request). Many seeds and filters run as a campaign
+(tools/campaign.py: Dask, the plant once per seed); tests/test_campaign_dask.py checks that both agree.
 
     python -m tools.seeds [FILTER] [N] [--json FILE]
 
