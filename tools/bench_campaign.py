@@ -7,7 +7,8 @@ Every run as a campaign runs it: no telemetry socket, no zenoh, the plant inline
   against one ESKF run and against five full runs (each with its own plant). Target: ≤ 3.2× one ESKF run.
 * ``workers``: the same campaign (cruise × eskf × several seeds) on a local cluster of 1 and of 2 workers:
   wall time of each (the speedup; target ≥ 1.7× on 2 cores) and the CPU seconds spent in runs, with the
-  host's load average (the host is shared: a loaded host cannot give 2 workers two cores).
+  host's load average (the host is shared: a loaded host cannot give 2 workers two cores), and the speedup
+  with a core per worker, 2 × (CPU s per run on 1 worker) / (CPU s per run on 2), which the load does not set.
 * throughput of the 2-worker campaign: simulated seconds per wall second and runs per hour.
 Wall times are from the first task submitted to the last result (``runs_wall_s``), so that the cluster's
 start-up and the summary (figures), paid once per campaign, do not dilute the speedup; the whole
@@ -83,6 +84,9 @@ def bench_workers(duration_s: float, seeds: str) -> dict:
     out["load_avg_after"] = os.getloadavg()[0]
     out["speedup_2_vs_1"] = out["workers_1"]["runs_wall_s"] / out["workers_2"]["runs_wall_s"]
     out["speedup_2_vs_1_whole_campaign"] = out["workers_1"]["wall_s"] / out["workers_2"]["wall_s"]
+    # what 2 workers give when each has a core of its own (an idle 2-core host): 2 × the CPU per run on 1 worker
+    # over the CPU per run on 2 (what the second worker costs each run: contention, Dask), load-independent
+    out["speedup_2_vs_1_cpu_bound"] = 2.0 * out["workers_1"]["runs_cpu_s"] / out["workers_2"]["runs_cpu_s"]
     out["target_speedup"] = 1.7
     return out
 
@@ -103,7 +107,9 @@ def run_bench_campaign(json_path: str | None, quick: bool = False) -> int:
               f"{r['runs_cpu_s']:.1f} CPU s in runs: {r['cores_busy']:.2f} cores busy), "
               f"{r['sim_s_per_wall_s']:.1f} sim-s per wall-s, {r['runs_per_hour']:.0f} runs/hour")
     print(f"speedup 2 vs 1 workers: {w['speedup_2_vs_1']:.2f}× on the runs "
-          f"({w['speedup_2_vs_1_whole_campaign']:.2f}× whole campaign; target ≥ {w['target_speedup']}×; load average "
+          f"({w['speedup_2_vs_1_whole_campaign']:.2f}× whole campaign; "
+          f"{w['speedup_2_vs_1_cpu_bound']:.2f}× with a core per worker, from CPU s per run; "
+          f"target ≥ {w['target_speedup']}×; load average "
           f"{w['load_avg_before']:.2f} before, {w['load_avg_after']:.2f} after, on {os.cpu_count()} CPUs)")
     if json_path:
         Path(json_path).write_text(json.dumps({"filters_shared_plant": f, "workers": w}, indent=1) + "\n")
