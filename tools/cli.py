@@ -14,6 +14,7 @@ import os
 import sys
 from pathlib import Path
 
+from tools.campaign_cli import add_campaign_parser, cmd_campaign
 from tools.cli_common import (
     Parser,
     UsageError,
@@ -59,6 +60,10 @@ BENCH_TARGETS = {
              "Run the default scenario as `kfsitl run` does, with the CLI's defaults (default link mapping, and "
              "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
              "loop's host time (60 s runs; 10 s with --quick)."),
+    "campaign": ("campaign cost: five filters on a shared plant vs one ESKF run, 1 vs 2 workers",
+                 "CPU seconds of five filters (eskf, eskf15, iekf, inekf, mekf) on one (scenario, seed) with the "
+                 "plant run once, against one ESKF run and five full runs; wall time of a campaign on 1 and 2 "
+                 "local workers (speedup), sim-seconds per wall-second and runs per hour (tools/bench_campaign.py)."),
 }
 
 
@@ -149,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_profile(sub, FILTERS)
     _add_allan(sub)
     _add_bench(sub)
+    add_campaign_parser(sub)      # tools/campaign_cli.py
     from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
 
     add_info_commands(sub)
@@ -181,6 +187,8 @@ def _dispatch(args) -> int:
         return cmd_replay(args)
     if args.cmd == "scenarios":
         return cmd_scenarios(args)
+    if args.cmd == "campaign":
+        return cmd_campaign(args)
     if args.cmd == "profile":
         from tools.profile import cmd_profile
 
@@ -206,6 +214,10 @@ def _dispatch(args) -> int:
         from tools.bench_replay import run_bench_replay
 
         return run_bench_replay(args.json, quick=args.quick)
+    if args.cmd == "bench" and args.what == "campaign":
+        from tools.bench_campaign import run_bench_campaign
+
+        return run_bench_campaign(args.json, quick=args.quick)
     if args.cmd == "bench" and args.what == "links":
         from tools.bench_links import run_bench_links
 
