@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.core.params import IV
-
 
 class StateLog:
     def __init__(self, est_task, n_max: int):
@@ -28,7 +26,6 @@ class StateLog:
         self.P = np.zeros((n_max, ndx, ndx))
         self.baro_offset_m = np.full(n_max, np.nan)
         self.n = 0
-        self._i_hor = IV["t_horizon_us"]
 
     def record(self, t_us: int) -> None:
         f = self.est.filter
@@ -36,8 +33,7 @@ class StateLog:
             return
         i = self.n
         self.t_us[i] = t_us
-        # the ESKF keeps its horizon time in its int array; the UKF-M peer as an attribute
-        self.t_horizon_us[i] = int(f.t_horizon_us) if hasattr(f, "t_horizon_us") else int(f.iv[self._i_hor])
+        self.t_horizon_us[i] = f.t_horizon_us      # estimator.api.NavFilter
         self.x[i] = f.x
         self.P[i] = f.P
         if self.est.baro_offset_m is not None:

@@ -74,5 +74,23 @@ def euler_sigma_rad(q_nb, P_att) -> np.ndarray:
     return out
 
 
+def fill_snapshot(out, q_nb, v_ned_mps, p_ned_m, P_nav, layout, gyro_b_rps, gyro_bias_rps) -> None:
+    """``nav_snapshot`` in Python, for filters whose published state is not one ``xo``/``P`` pair.
+
+    ``out`` float64 (SNAP_LEN); ``P_nav`` the covariance in ESKF coordinates over ``layout``'s tangent
+    blocks (its ``att`` block is the right, body-frame attitude error of ``q_nb``); σ p is NaN for a
+    layout without ``pos``; ω = gyro − gyro bias (rad/s, body FRD).
+    """
+    out[SNAP["q"]], out[SNAP["v"]], out[SNAP["p"]] = q_nb, v_ned_mps, p_ned_m
+    s = layout.dx["att"]
+    out[SNAP["sig_e"]] = euler_sigma_rad(q_nb, P_nav[s, s])
+    if layout.has("pos"):
+        s = layout.dx["pos"]
+        out[SNAP["sig_p"]] = np.sqrt(np.maximum(np.diag(np.asarray(P_nav[s, s], float)), 0.0))
+    else:
+        out[SNAP["sig_p"]] = np.nan
+    out[SNAP["omega"]] = np.asarray(gyro_b_rps, float) - gyro_bias_rps
+
+
 def empty_snapshot() -> np.ndarray:
     return np.full(SNAP_LEN, np.nan)

@@ -2,12 +2,16 @@
 
 The mixin needs ``xo`` (the current-time nominal state, storage order of ``layout``), ``P``,
 ``iv`` (the int vector of params.py) and ``layout``. Views are not writeable, so callers cannot
-change filter state by accident; they follow the filter as it runs (no copies).
+change filter state by accident; they follow the filter as it runs (no copies). With the filter's
+``imu``/``push``/``initialise``/``warmup`` it makes up ``estimator.api.NavFilter``.
 """
 
 from __future__ import annotations
 
+import numpy as np
+
 from estimator.core.params import INT_NAMES, IV
+from estimator.core.snapshot import fill_snapshot
 
 
 class NavStateViews:
@@ -45,3 +49,35 @@ class NavStateViews:
 
     def counters(self) -> dict[str, int]:
         return {k: int(self.iv[IV[k]]) for k in INT_NAMES if k.startswith("n_")}
+
+    # ---------------------------------------------------------------- estimator.api.NavFilter
+    estimates_position = True
+
+    @property
+    def has_mag_bias(self) -> bool:
+        return self.layout.has("mag_bias")
+
+    @property
+    def has_gnss_bias(self) -> bool:
+        return self.layout.has("gnss_bias")
+
+    @property
+    def gyro_bias_rps(self):
+        """The current-time gyro-bias estimate (rad/s, read-only), zeros for a layout without one."""
+        if not self.layout.has("gyro_bias"):
+            return self._ro(np.zeros(3, self.dtype))
+        return self._ro(self.xo[self.layout.x["gyro_bias"]])
+
+    @property
+    def t_horizon_us(self) -> int:
+        """Sample time (µs) of the delayed-horizon state ``x``."""
+        return int(self.iv[IV["t_horizon_us"]])
+
+    def covariance_nav(self):
+        """P in ESKF coordinates (body δθ, δv, δp, ...): the native P of a filter in those coordinates."""
+        return self.covariance
+
+    def snapshot_into(self, gyro_b_rps, out) -> None:
+        """The published state into ``out`` (float64, laid out by ``snapshot.SNAP``; see ``fill_snapshot``)."""
+        fill_snapshot(out, self.q_nb, self.v_ned_mps, self.p_ned_m, self.covariance_nav(), self.layout,
+                      gyro_b_rps, self.gyro_bias_rps)

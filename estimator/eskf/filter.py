@@ -18,6 +18,7 @@ Usage (what firmware_sim's estimator task does)::
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 
@@ -25,6 +26,7 @@ from estimator.core.align import initial_covariance, initial_nominal
 from estimator.core.kernel_common import status_words
 from estimator.core.layout import ESKF_PACK, StateLayout, eskf_layout
 from estimator.core.params import IV, N_INTS, N_PARAMS, PRM, new_ints
+from estimator.core.snapshot import empty_snapshot, nav_snapshot
 from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, new_status, status_dtype
 from estimator.core.views import NavStateViews
 from estimator.eskf import kernels as K
@@ -181,6 +183,15 @@ class Eskf(NavStateViews):
         self.status[:] = new_status(dtype)
         self.var_min[:], self.var_max[:] = variance_limits(L, dtype)
         self._apply_config()
+        # ``snapshot_into(gyro_b_rps, out)`` (estimator.api.NavFilter) is one compiled call with the
+        # state arrays and block offsets bound here once: no Python frame, no lookups per call
+        self.snapshot_into = partial(nav_snapshot, self.xo, self.P, *self._snapshot_offsets())
+
+    def _snapshot_offsets(self) -> tuple[int, ...]:
+        """(q, v, p, gyro bias (−1: none) in x; att, pos in dx): ``snapshot.nav_snapshot``'s offsets."""
+        L = self.layout
+        return (L.x["att"].start, L.x["vel"].start, L.x["pos"].start,
+                L.x["gyro_bias"].start if L.has("gyro_bias") else -1, L.dx["att"].start, L.dx["pos"].start)
 
     # ---------------------------------------------------------------- configuration
     def _apply_config(self) -> None:
@@ -258,8 +269,10 @@ class Eskf(NavStateViews):
             scratch.push(kind, 20_000, np.zeros(MEAS_DIM[kind]), np.ones(MEAS_DIM[kind]))
         for k in range(30, 400):
             scratch.imu(k * 1000, np.zeros(3), np.array([0.0, 0.0, -9.80665]))
+        scratch.snapshot_into(np.zeros(3), empty_snapshot())     # the published-state call, for this dtype
 
-    # read-only views (q_nb, v_ned_mps, p_ned_m, covariance, block, counters): views.NavStateViews
+    # read-only views (q_nb, v_ned_mps, p_ned_m, covariance, block, counters) and the rest of
+    # estimator.api.NavFilter (snapshot_into is bound in __init__): views.NavStateViews
 
 
 def predict_direct(f: Eskf, gyro_b_rps, accel_b_mps2, dt_s: float) -> None:

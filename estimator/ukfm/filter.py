@@ -29,6 +29,7 @@ import numpy as np
 from estimator.core.align import initial_covariance, initial_nominal
 from estimator.core.kernel_common import imu_sample_ok
 from estimator.core.params import PRM
+from estimator.core.snapshot import fill_snapshot
 from estimator.core.status import FUSE_REJECT_GATE, FUSE_REJECT_NONFINITE, MEAS, MEAS_DIM, new_status
 from estimator.eskf import kernels as EK
 from estimator.eskf.filter import EskfConfig
@@ -36,7 +37,10 @@ from estimator.ukfm.ukf import KINDS, Ukfm
 
 
 class UkfmFilter:
+    """The UKF-M on the ESKF's delayed horizon; an ``estimator.api.NavFilter``."""
+
     name = "ukfm"
+    estimates_position = True
 
     def __init__(self, config: EskfConfig | None = None, layout: str = "eskf", dtype=np.float64):
         self.cfg = c = config or EskfConfig()
@@ -90,6 +94,27 @@ class UkfmFilter:
 
     def counters(self) -> dict[str, int]:
         return dict(self._n)
+
+    @property
+    def has_mag_bias(self) -> bool:
+        return self.layout.has("mag_bias")
+
+    @property
+    def has_gnss_bias(self) -> bool:
+        return self.layout.has("gnss_bias")
+
+    @property
+    def gyro_bias_rps(self):
+        return self.xo[self.layout.x["gyro_bias"]]
+
+    def covariance_nav(self):
+        """The UKF's P: its retraction is the ESKF's (right, body-frame attitude error)."""
+        return self.P
+
+    def snapshot_into(self, gyro_b_rps, out) -> None:
+        """The published state into ``out`` (``snapshot.SNAP``): xo, the horizon P's σ, gyro − bias."""
+        fill_snapshot(out, self.q_nb, self.v_ned_mps, self.p_ned_m, self.P, self.layout, gyro_b_rps,
+                      self.gyro_bias_rps)
 
     def warmup(self) -> None:
         """Compile the UKF and nominal kernels on a scratch copy (no state is touched)."""
