@@ -209,9 +209,10 @@ class Firmware:
         if not est.aligned:
             return
         s = est.snapshot()
-        p = s[7:10]
+        p = s[SNAP["p"]]
         flags = 1 | (2 if p[0] == p[0] else 0)      # position valid: not NaN
-        self._publish_state(est.t_imu_us, flags, s[0:4], s[4:7], p, s[10:13], s[13:16], self.home)
+        self._publish_state(est.t_imu_us, flags, s[SNAP["q"]], s[SNAP["v"]], p, s[SNAP["sig_e"]], s[SNAP["sig_p"]],
+                            self.home)
 
     # ---------------------------------------------------------------- harness interface
     def start(self, t0_us: int) -> None:

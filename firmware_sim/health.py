@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.core.status import MEAS
+
 # MAVLink common.xml ESTIMATOR_STATUS_FLAGS (values as in the dialect)
 ESTIMATOR_ATTITUDE = 1
 ESTIMATOR_VELOCITY_HORIZ = 2
@@ -78,10 +80,9 @@ class Health:
         bits = 0
         if f.initialised:
             st = f.status
-            names = ("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity")
 
             def recent(kind):
-                i = names.index(kind)
+                i = MEAS[kind]                # status rows in status.MEAS_KINDS order
                 return st[i]["t_fused_us"] >= 0 and t_us - int(st[i]["t_fused_us"]) <= self.timeout_us + 300_000
             bits |= ESTIMATOR_ATTITUDE
             if not est.attitude_only:
@@ -91,7 +92,7 @@ class Health:
                     bits |= ESTIMATOR_POS_HORIZ_REL | ESTIMATOR_POS_HORIZ_ABS
                 if recent("baro") or recent("gnss_pos"):
                     bits |= ESTIMATOR_POS_VERT_ABS
-                rej = int(st[names.index("gnss_pos")]["n_rejected"])
+                rej = int(st[MEAS["gnss_pos"]]["n_rejected"])
                 if rej > self._gnss_rejected_seen:
                     bits |= ESTIMATOR_GPS_GLITCH
                     self.counters["gnss_glitches"] += rej - self._gnss_rejected_seen

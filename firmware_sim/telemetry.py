@@ -60,6 +60,8 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink2
 
+from estimator.core.snapshot import SNAP
+from estimator.core.status import MEAS
 from links.mavlink_fast import FrameEncoder
 
 from .battery import BatteryModel
@@ -86,6 +88,9 @@ _ENC_ODOMETRY = FrameEncoder(_Odometry)
 _ENC_LOCAL_POSITION_NED = FrameEncoder(_LocalPositionNed)
 _ENC_GLOBAL_POSITION_INT = FrameEncoder(_GlobalPositionInt)
 _VEL_COV_UNKNOWN = (float("nan"),) + (0.0,) * 20      # ODOMETRY: velocity covariance not sent (first element NaN)
+# the published state's fields (EstimatorTask.snapshot, laid out by estimator.core.snapshot.SNAP)
+_SNAP_Q, _SNAP_V, _SNAP_P, _SNAP_SIG_E, _SNAP_SIG_P, _SNAP_OMEGA = (SNAP[k] for k in ("q", "v", "p", "sig_e", "sig_p",
+                                                                                     "omega"))
 
 # (name, MAVLink message id, default rate in Hz, phase in ms); the order is the send order within a tick.
 # The state streams (attitude, odometry, positions) share the 20 ms grid's ticks: they read one snapshot of
@@ -353,9 +358,9 @@ class TelemetryTask:
         est = self.est
         if t_us != self._cache_t:
             snap = self._s = est.snapshot()
-            self._q = snap[0:4]
-            self._v = snap[4:7]
-            self._p = snap[7:10]
+            self._q = snap[_SNAP_Q]
+            self._v = snap[_SNAP_V]
+            self._p = snap[_SNAP_P]
             self._euler = None
             self._cache_t = t_us
         return est.t_imu_us
@@ -366,15 +371,13 @@ class TelemetryTask:
         return self._euler
 
     def _rts(self) -> list[float]:
-        return self._s[16:19]
+        return self._s[_SNAP_OMEGA]
 
     def _flags(self) -> int:
         return self.health.flags if self.health is not None else 0
 
     def _ratio(self, kind: str) -> float:
-        st = self.est.filter.status
-        names = ("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity")
-        rec = st[names.index(kind)]
+        rec = self.est.filter.status[MEAS[kind]]     # rows in status.MEAS_KINDS order
         return float(rec["test_ratio"]) if rec["t_us"] >= 0 else 0.0
 
     # ---------------------------------------------------------------- messages (True when sent)
@@ -412,9 +415,9 @@ class TelemetryTask:
                2 * (x * z + w * y) * vn + 2 * (y * z - w * x) * ve + (1 - 2 * (x * x + y * y)) * vd)
         snap = self._s
         pose_cov = [0.0] * 21
-        for k, sigma in zip((0, 6, 11, 15, 18, 20), snap[13:16] + snap[10:13], strict=True):
+        for k, sigma in zip((0, 6, 11, 15, 18, 20), snap[_SNAP_SIG_P] + snap[_SNAP_SIG_E], strict=True):
             pose_cov[k] = sigma * sigma
-        rates = snap[16:19]
+        rates = snap[_SNAP_OMEGA]
         fr, child = mavlink2.MAV_FRAME_LOCAL_NED, mavlink2.MAV_FRAME_BODY_FRD
         est_type = mavlink2.MAV_ESTIMATOR_TYPE_AUTOPILOT
         self.mav.send_fields(t, _ENC_ODOMETRY,
@@ -480,7 +483,7 @@ class TelemetryTask:
         flags = self._flags() & 0xFFFF
         if est.aligned:
             mag = self._ratio("heading" if est.attitude_only else "mag")
-            sp = est.snapshot()[13:16]
+            sp = est.snapshot()[_SNAP_SIG_P]
             h_acc, v_acc = math.hypot(sp[0], sp[1]), sp[2]
         else:
             mag, h_acc, v_acc = 0.0, NAN, NAN
