@@ -159,7 +159,11 @@ class UkfmFilter:
             self._n["n_bad_imu"] += 1
             return -1
         dt_us = t_us - self.t_last_us
-        if self.t_last_us >= 0 and (dt_us <= 0 or dt_us > self.cfg.max_imu_dt_us):
+        if self.t_last_us >= 0 and dt_us <= 0:
+            # time went backwards or repeated: rejected (−1, as the other filters), nothing changes
+            self._n["n_bad_dt"] += 1
+            return -1
+        if self.t_last_us >= 0 and dt_us > self.cfg.max_imu_dt_us:
             self._n["n_bad_dt"] += 1
             self.t_last_us = max(self.t_last_us, t_us)
             return 0
