@@ -16,8 +16,10 @@ Members
     ``layout``                  the state layout (``core.layout.StateLayout``) of ``x`` and ``covariance``
     ``warmup()``                compile every kernel it uses for its dtype (no state touched)
     ``initialise(t_us, accel_mean_b, mag_b, p_ned_m, v_ned_mps, gnss_sigma, baro_from_gnss)``
-                                align from sensor data and start at sample time ``t_us``; a filter that
-                                does not ``estimates_position`` aligns from accel + mag alone (p, v unused)
+                                align from sensor data and start at sample time ``t_us`` (a past fix's
+                                time for a navigation filter); a filter that does not
+                                ``estimates_position`` aligns from accel + mag alone at the newest IMU
+                                sample's time (p, v and the GNSS σ unused)
     ``imu(t_us, gyro_b_rps, accel_b_mps2) -> int``
                                 one IMU sample: ≥ 0 fusions it caused on the horizon, < 0 rejected (counted)
     ``push(kind, t_us, z, var) -> int``
