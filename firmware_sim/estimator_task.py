@@ -213,7 +213,7 @@ class EstimatorTask:
         if self._snap_ver == self._ver:
             return self._snap
         out = self._snap_arr
-        if not self.filter.initialised:
+        if not self._aligned and not self.filter.initialised:      # _aligned: no property call per tick
             out[:] = np.nan
         else:
             self._snapshot_into(self._gyro_last, out)
