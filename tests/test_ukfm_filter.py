@@ -67,6 +67,6 @@ def test_bad_imu_samples_are_rejected_and_counted():
     f = _started()
     assert f.imu(500_000, np.array([np.nan, 0, 0]), np.zeros(3)) == -1
     assert f.imu(500_000, np.zeros(3), np.array([1e4, 0, 0])) == -1
-    assert f.imu(300_000, np.zeros(3), np.array([0.0, 0.0, -9.8])) == -1     # out of order (dt ≤ 0): rejected, as every filter
+    assert f.imu(300_000, np.zeros(3), np.array([0.0, 0.0, -9.8])) == -1     # out of order: rejected
     c = f.counters()
     assert c["n_bad_imu"] == 2 and c["n_bad_dt"] == 1
