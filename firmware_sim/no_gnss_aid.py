@@ -70,8 +70,8 @@ class ConstantPositionAid:
         if self._t_fix_us is not None and t_us - self._t_fix_us < FIX_TIMEOUT_US:
             return                              # real fixes are coming
         if t_us >= self._t_next_us:
-            if task.attitude_only:
-                f.set_velocity_ned(self._v0, t_us, self._var_v)
+            if task.attitude_only:              # the MEKF's tilt reference (estimator/mekf/nav.py)
+                task._push("gnss_vel", t_us, self._v0, self._var_v)
             else:
                 # sampled now: the delayed horizon fuses it when it gets there, like any other measurement
                 task._push("gnss_pos", t_us, self._p0, self._var_p)
