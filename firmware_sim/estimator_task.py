@@ -11,7 +11,7 @@ sensor) is not fused, and a sensor stuck for 0.5 s is flagged stale in ``health`
 
 The task talks to its filter only through ``estimator.api.NavFilter``: it hands every filter the same
 navigation measurements, and a filter that is not a navigation filter says so there. The
-attitude-only MEKF (``estimates_position`` False) sits behind its adapter ``estimator.mekf.filter.nav.MekfNav``,
+attitude-only MEKF (``estimates_position`` False) sits behind its adapter ``estimator.mekf.nav.MekfNav``,
 which aligns from the accelerometer and magnetometer alone, fuses the magnetometer as a magnetic
 heading and takes the GNSS velocity as its tilt reference (see there); the task aligns such a filter
 at an IMU sample, without a fix, and then has no baro height offset (the baro is not fused).
@@ -27,7 +27,7 @@ from estimator.api import NavFilter
 from estimator.core.snapshot import empty_snapshot
 from estimator.eskf.filter import Eskf, EskfConfig
 from estimator.inekf.filter import Inekf
-from estimator.mekf.filter.nav import MekfNav
+from estimator.mekf.nav import MekfNav
 from estimator.ukfm.filter import UkfmFilter
 
 from .data_validator import sensor_validators

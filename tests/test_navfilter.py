@@ -28,7 +28,7 @@ from estimator.core.snapshot import SNAP, SNAP_LEN, empty_snapshot
 from estimator.core.status import MEAS, MEAS_KINDS, new_status
 from estimator.eskf.filter import EskfConfig
 from estimator.mekf.filter import Mekf, MekfConfig
-from estimator.mekf.filter.nav import MEKF_HEADING_CORR_S, MEKF_KIN_ACCEL_SIGMA, MekfNav
+from estimator.mekf.nav import MEKF_HEADING_CORR_S, MEKF_KIN_ACCEL_SIGMA, MekfNav
 from firmware_sim.estimator_task import FILTERS, EstimatorTask, make_filter
 
 ROOT = Path(__file__).resolve().parent.parent
