@@ -16,6 +16,7 @@ a flight controller's drivers do:
 from __future__ import annotations
 
 import dataclasses
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -55,9 +56,24 @@ def gnss_to_ned(fix, origin: tuple[float, float, float]) -> GnssNed | None:
                    fix.h_acc_m, fix.v_acc_m, fix.s_acc_mps, fix.fix_type)
 
 
+_FIELDS_AFTER_T: dict[type, Callable] = {}     # message type → attrgetter of its fields after t_us
+
+
 def restamp(m, t_us: int):
-    """A copy of message ``m`` with sample time ``t_us`` (its ``stamped`` flag, the wire's, is kept)."""
-    return dataclasses.replace(m, t_us=int(t_us))
+    """A copy of message ``m`` with sample time ``t_us`` (its ``stamped`` flag, the wire's, is kept).
+
+    The same record ``dataclasses.replace(m, t_us=...)`` makes (every ``links.messages`` record starts with
+    ``t_us`` and has at least two more fields), built from one attrgetter: ``replace`` looks up the fields
+    on every call, a few µs on a path that runs for every magnetometer and baro sample.
+    """
+    cls = type(m)
+    get = _FIELDS_AFTER_T.get(cls)
+    if get is None:
+        names = [f.name for f in dataclasses.fields(cls)]
+        if names[0] != "t_us" or len(names) < 3 or not all(f.init for f in dataclasses.fields(cls)):
+            return dataclasses.replace(m, t_us=int(t_us))
+        get = _FIELDS_AFTER_T[cls] = operator.attrgetter(*names[1:])
+    return cls(int(t_us), *get(m))
 
 
 class Driver:

@@ -133,11 +133,10 @@ class Firmware:
         self.pace = sched.pace
         # bound once: the 1 kHz task bodies read these instead of walking attribute chains
         self._now = sched.emulated_now_us
-        self._imu_fused = probe.samples["imu_to_fused"].append
-        self._imu_sent, self._imu_to_link, self._imu_to_driver = (a.append for a in probe.delivery_arrays("imu"))
         self._imu_poll = self.imu_drv.poll
         self._imu_rx = self.imu_drv.link
-        self._on_imu = est.on_imu
+        self._imu_path = (*(a.append for a in probe.delivery_arrays("imu")), probe.samples["imu_to_fused"].append,
+                          est.on_imu, est, sched)
         self._after_estimator = watch.after_estimator
         self._tele_tick = tele.tick
         self.state_out = None
@@ -145,9 +144,9 @@ class Firmware:
 
     def _build_tasks(self) -> None:
         cfg, sched = self.cfg, self.sched
-        sched.add("drivers", 1000, self.drivers_task)
+        sched.add("drivers", 1000, self._sensor_service)     # drivers_task's body, without the wrapper call
         sched.add("estimator", 1000, self.estimator_task)
-        sched.add("telemetry", 1000, self.telemetry_task)
+        sched.add("telemetry", 1000, self.telemetry_task, due=self.tele.next_due_us)   # runs when a stream is due
         sched.add("housekeeping", 1, self.est.housekeeping)   # HEARTBEAT is in the telemetry stream table
         sched.add("health", 10, self.health_task)
         if cfg.zenoh_listen or cfg.zenoh_connect:
@@ -172,23 +171,26 @@ class Firmware:
         return max(self.est.t_imu_us, 0)
 
     def estimator_task(self, t_us: int) -> None:
-        """The IMU driver drains its FIFO; each sample goes to the filter with its own sample time."""
+        """The IMU driver drains its FIFO; each sample goes to the filter with its own sample time.
+
+        ``LatencyProbe.delivered("imu", ...)`` and the scheduler's emulated clock (``emulated_now_us``) are
+        inlined: this runs for every sample, and two method calls per sample were a tenth of the task.
+        """
         msgs = self._imu_poll(t_us)
         if not msgs:
             return
-        now, est, on_imu = self._now, self.est, self._on_imu
-        imu_sent, imu_to_link, imu_to_driver, imu_fused = \
-            self._imu_sent, self._imu_to_link, self._imu_to_driver, self._imu_fused
-        t_drv = now()
+        imu_sent, imu_to_link, imu_to_driver, imu_fused, on_imu, est, sched = self._imu_path
+        clock, t_frame, f0, k = sched.clock, sched.frame_t_us, sched.frame_start_ns, sched.target_scale
+        t_drv = t_frame + k * (clock() - f0) * 1e-3
         for s, t_arr in zip(msgs, self._imu_rx.last_arrival_us, strict=True):
             t = s.t_us
-            imu_sent(t)                       # LatencyProbe.delivered("imu", ...), inlined for the 1 kHz path
+            imu_sent(t)
             if s.stamped:
                 imu_to_link(t_arr - t)
             imu_to_driver(int(t_drv - t))
             n_fusions = est.fusions
             on_imu(s)
-            t_now = now()
+            t_now = t_frame + k * (clock() - f0) * 1e-3
             imu_fused(int(t_now - t))
             if est.fusions != n_fusions:      # only then can a fusion counter have moved
                 self._after_estimator(t_now)

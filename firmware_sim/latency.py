@@ -84,7 +84,12 @@ class FusionWatch:
 
     def __init__(self, status: np.ndarray, kinds: tuple[str, ...], probe: LatencyProbe):
         self.probe = probe
-        self._rows = [(kinds.index(k), s) for k, s in self.KINDS.items() if k in kinds]
+        # per watched kind: its status row, its sensor, and that sensor's stage arrays (bound once: this runs
+        # after every fusion, and an f-string + dict lookup per event was most of it)
+        self._rows = [(kinds.index(k), s, probe.samples[f"{s}_to_fused"], probe.fused_t_us[s])
+                      for k, s in self.KINDS.items() if k in kinds]
+        self._to_attitude = {s: probe.samples[f"{s}_to_attitude"] for s in SENSORS}
+        self._imu_to_attitude = probe.samples["imu_to_attitude"]
         # field views into the live status array: cheap to index every tick
         self._n_fused = status["n_fused"]
         self._t_fused = status["t_fused_us"]
@@ -92,20 +97,21 @@ class FusionWatch:
         self._pending: list[tuple[str, int]] = []
 
     def after_estimator(self, t_now_us: float) -> None:
-        n_fused = self._n_fused
-        for j, (row, sensor) in enumerate(self._rows):
-            n = int(n_fused[row])
-            if n != self._seen[j]:
-                self._seen[j] = n
+        n_fused = self._n_fused.tolist()
+        seen = self._seen
+        for j, (row, sensor, to_fused, fused_t) in enumerate(self._rows):
+            n = n_fused[row]
+            if n != seen[j]:
+                seen[j] = n
                 t_s = int(self._t_fused[row])
-                self.probe.record(f"{sensor}_to_fused", t_now_us - t_s)
-                self.probe.fused_t_us[sensor].append(t_s)
+                to_fused.append(int(round(t_now_us - t_s)))      # LatencyProbe.record, inlined
+                fused_t.append(t_s)
                 self._pending.append((sensor, t_s))
 
     def after_attitude(self, t_send_us: float, t_imu_us: int) -> None:
-        p = self.probe
-        p.record("imu_to_attitude", t_send_us - t_imu_us)
+        self._imu_to_attitude.append(int(round(t_send_us - t_imu_us)))
         if self._pending:
+            to_attitude = self._to_attitude
             for sensor, t_s in self._pending:
-                p.record(f"{sensor}_to_attitude", t_send_us - t_s)
+                to_attitude[sensor].append(int(round(t_send_us - t_s)))
             self._pending.clear()

@@ -1,7 +1,10 @@
 """Deterministic scheduler: a virtual clock in integer µs and a fixed-order task table.
 
-Each task runs when ``(t_us - offset_us) % period_us == 0``, in the order it was added. Every
-run is timed with ``perf_counter_ns``; timings never influence what is computed, so a run is
+Each task runs when ``(t_us - offset_us) % period_us == 0``, in the order it was added, unless it
+has a ``due`` callable (``add(..., due=...)``: the sim time of its next work, e.g. the telemetry stream
+table's next message) and that time is still ahead: a task that would find nothing to do is not called
+(counted in ``idle``; it costs one ``due()`` call instead of a timed run). Every run is timed with
+``perf_counter_ns``; timings never influence what is computed, so a run is
 reproducible whatever the host does. Two pacings share this code: lockstep (as fast as
 possible) and real time (sleep until the wall clock catches up; never skip work).
 
@@ -52,6 +55,8 @@ class Task:
     fn: object
     offset_us: int = 0
     budget_us: float | None = None
+    due: object = None           # callable () -> sim time µs of the next work (None: every slot is run)
+    idle: int = 0                # slots skipped because nothing was due
     durations_ns: array = field(default_factory=lambda: array("q"))
     starts_ns: array = field(default_factory=lambda: array("q"))   # host ns from the frame start
 
@@ -59,12 +64,13 @@ class Task:
         """p50/p99/max of the scaled duration (µs), start offset and jitter, overruns and load.
 
         ``budget_us`` None: overruns are counted against the frame period ``frame_us``.
-        ``load_pct`` is the task's share of the CPU over the run, in % of the frame time.
+        ``load_pct`` is the task's share of the CPU over the run, in % of the frame time; ``runs`` counts
+        the runs, ``idle`` the slots skipped with nothing due (a task with ``due``).
         """
         k = float(target_scale)
         d = np.frombuffer(self.durations_ns, dtype=np.int64) * (k / 1000.0)
         s = np.frombuffer(self.starts_ns, dtype=np.int64) * (k / 1000.0)
-        out = {**_pct(d), "runs": int(d.size)}
+        out = {**_pct(d), "runs": int(d.size), "idle": int(self.idle)}
         limit = self.budget_us if self.budget_us is not None else frame_us
         out["budget_us"] = self.budget_us
         out["overruns"] = int(np.count_nonzero(d > limit)) if (limit is not None and d.size) else 0
@@ -74,7 +80,8 @@ class Task:
             out["start_jitter_us"] = float(np.percentile(s, 99)) - p50
         else:
             out["start_offset_p50_us"] = out["start_jitter_us"] = None
-        out["load_pct"] = (float(d.sum()) / (d.size * self.period_us) * 100.0) if d.size else 0.0
+        slots = d.size + self.idle
+        out["load_pct"] = (float(d.sum()) / (slots * self.period_us) * 100.0) if d.size else 0.0
         return out
 
 
@@ -91,17 +98,23 @@ class Scheduler:
         self.frame_ns = array("q")          # host ns of each whole frame (all tasks of one tick)
         self._wall0_ns: int | None = None
         self._t0_us = 0
-        self._frame_t_us = 0
-        self._frame_start_ns = 0
+        # the current frame, for the emulated clock (emulated_now_us; read by the firmware's 1 kHz path)
+        self.clock = time.perf_counter_ns   # the host clock of every timing (ns)
+        self.frame_t_us = 0                 # sim time of the frame
+        self.frame_start_ns = 0             # host time at its start
         self._table: list[tuple] | None = None   # due tasks per tick of the hyperperiod (built on first tick)
 
-    def add(self, name: str, rate_hz: float, fn, offset_us: int = 0, budget_us: float | None = None) -> Task:
+    def add(self, name: str, rate_hz: float, fn, offset_us: int = 0, budget_us: float | None = None,
+            due=None) -> Task:
+        """Add a task; ``due``: a callable () -> the sim time (µs) of the task's next work, asked at each of
+        its slots; the task runs only when that time has come (it must never be later than the task's next
+        work, or that work is delayed)."""
         period = int(round(1e6 / rate_hz))
         if period % self.tick_us:
             raise ValueError(f"task {name}: period {period} µs is not a multiple of the {self.tick_us} µs tick")
         if any(t.name == name for t in self.tasks):
             raise ValueError(f"task {name!r} is already in the table")
-        task = Task(name, period, fn, offset_us, budget_us)
+        task = Task(name, period, fn, offset_us, budget_us, due)
         self.tasks.append(task)
         self._table = None
         return task
@@ -111,7 +124,7 @@ class Scheduler:
         hyper = 1
         for t in self.tasks:
             hyper = math.lcm(hyper, t.period_us // tick)
-        return [tuple((t.fn, t.durations_ns.append, t.starts_ns.append) for t in self.tasks
+        return [tuple((t.fn, t.due, t, t.durations_ns.append, t.starts_ns.append) for t in self.tasks
                       if (k * tick - t.offset_us) % t.period_us == 0) for k in range(hyper)]
 
     @property
@@ -142,11 +155,14 @@ class Scheduler:
             table = self._table = self._build_table()
         if t_us % self.tick_us:
             raise ValueError(f"tick at {t_us} µs is off the {self.tick_us} µs grid")
-        clock = time.perf_counter_ns
+        clock = self.clock
         f0 = t0 = clock()
-        self._frame_t_us = t_us
-        self._frame_start_ns = f0
-        for fn, add_duration, add_start in table[(t_us // self.tick_us) % len(table)]:
+        self.frame_t_us = t_us
+        self.frame_start_ns = f0
+        for fn, due, task, add_duration, add_start in table[(t_us // self.tick_us) % len(table)]:
+            if due is not None and t_us < due():
+                task.idle += 1            # nothing to do: not run, not timed (the check is charged to the next task)
+                continue
             fn(t_us)
             t1 = clock()
             add_duration(t1 - t0)
@@ -156,7 +172,7 @@ class Scheduler:
 
     def emulated_now_us(self) -> float:
         """The emulated target's clock inside the current frame: tick time + K × host time since its start."""
-        return self._frame_t_us + self.target_scale * (time.perf_counter_ns() - self._frame_start_ns) * 1e-3
+        return self.frame_t_us + self.target_scale * (self.clock() - self.frame_start_ns) * 1e-3
 
     def timing_report(self) -> dict:
         k = self.target_scale

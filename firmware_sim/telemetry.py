@@ -285,6 +285,11 @@ class TelemetryTask:
         self._next = min(due + [self._land_due])
 
     # ---------------------------------------------------------------- the 1 kHz task
+    def next_due_us(self) -> int:
+        """The sim time of the next tick with work (a stream or the land detector due): earlier ticks do
+        nothing, so the scheduler need not run them (``Scheduler.add(..., due=...)``)."""
+        return self._next
+
     def tick(self, t_us: int) -> None:
         if t_us < self._next:
             return
