@@ -85,11 +85,12 @@ class Driver:
 
     def __init__(self, link, nominal_latency_us: int = 0):
         self.link = link
+        self._receive = link.receive
         self.nominal_latency_us = nominal_latency_us
         self.n_received = 0
 
     def poll(self, t_us: int) -> list:
-        msgs = self.link.receive(t_us)
+        msgs = self._receive(t_us)
         if msgs:
             self.n_received += len(msgs)
             for m in msgs:
@@ -128,7 +129,7 @@ class SensorDriver(Driver):
 
     def service(self, t_us: int) -> None:
         """Poll the port and hand each message to its sink (``poll`` inlined: this runs every tick)."""
-        msgs = self.link.receive(t_us)
+        msgs = self._receive(t_us)
         if not msgs:
             return
         self.n_received += len(msgs)

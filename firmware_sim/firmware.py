@@ -40,7 +40,7 @@ from links.mavlink_in import MavlinkIn
 from links.mavlink_out import MAV_TYPE_FIXED_WING, MavlinkOut
 from links.zenoh_link import STATE_RATE_HZ, StateOut
 
-from .drivers import Driver, SensorDriver
+from .drivers import Driver, SensorDriver, restamp
 from .estimator_task import EstimatorTask
 from .gcs import Gcs
 from .health import Health
@@ -133,8 +133,8 @@ class Firmware:
         self.pace = sched.pace
         # bound once: the 1 kHz task bodies read these instead of walking attribute chains
         self._now = sched.emulated_now_us
-        self._imu_poll = self.imu_drv.poll
-        self._imu_rx = self.imu_drv.link
+        self._imu_rx = imu_rx
+        self._imu_receive = imu_rx.receive
         self._imu_path = (*(a.append for a in probe.delivery_arrays("imu")), probe.samples["imu_to_fused"].append,
                           est.on_imu, est, sched)
         self._after_estimator = watch.after_estimator
@@ -173,20 +173,24 @@ class Firmware:
     def estimator_task(self, t_us: int) -> None:
         """The IMU driver drains its FIFO; each sample goes to the filter with its own sample time.
 
-        ``LatencyProbe.delivered("imu", ...)`` and the scheduler's emulated clock (``emulated_now_us``) are
-        inlined: this runs for every sample, and two method calls per sample were a tenth of the task.
+        This runs for every sample, so ``imu_drv.poll``, ``LatencyProbe.delivered("imu", ...)`` and the
+        scheduler's emulated clock (``emulated_now_us``) are inlined: the same stamps and probe values with
+        about half the interpreter work.
         """
-        msgs = self._imu_poll(t_us)
+        msgs = self._imu_receive(t_us)
         if not msgs:
             return
         imu_sent, imu_to_link, imu_to_driver, imu_fused, on_imu, est, sched = self._imu_path
         clock, t_frame, f0, k = sched.clock, sched.frame_t_us, sched.frame_start_ns, sched.target_scale
         t_drv = t_frame + k * (clock() - f0) * 1e-3
-        for s, t_arr in zip(msgs, self._imu_rx.last_arrival_us, strict=True):
-            t = s.t_us
-            imu_sent(t)
+        for s, t_arr in zip(msgs, self._imu_rx.last_arrival_us):     # same length (the port's contract)
             if s.stamped:
+                t = s.t_us
                 imu_to_link(t_arr - t)
+            else:                             # the IMU driver's stamp: reception time (Driver.poll)
+                s = restamp(s, t_us)
+                t = t_us
+            imu_sent(t)
             imu_to_driver(int(t_drv - t))
             n_fusions = est.fusions
             on_imu(s)

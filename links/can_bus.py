@@ -67,6 +67,7 @@ _CRC15_POLY = 0x4599
 _OVERHEAD_BITS = 67          # 64 frame bits + 3 intermission, for a 29-bit identifier, before stuffing
 _STUFFED_FIXED = 54          # SOF..DLC (39) + CRC (15)
 _ERROR_FRAME_BITS = 6 + 8 + 3  # error flag, error delimiter, intermission
+_NEVER_US = 1 << 62
 
 
 # ---------------- bit stuffing ----------------
@@ -384,6 +385,29 @@ class CanBus:
         self._run()
         out, self._done = self._done, []
         return out
+
+    def next_event_us(self) -> int:
+        """The first tick time (µs) at which ``advance`` has work: the frame on the wire ends or the next
+        transfer is ready (0 while frames wait for arbitration or to be handed out). Before it, ``advance``
+        returns ``[]`` and only moves the clock (``move_clock``)."""
+        if self._heap or self._done:
+            return 0
+        fl = self._in_flight
+        if fl is not None:
+            t_ns = fl[0]
+        elif self._pending:
+            t_ns = self._pending[0][0]
+        else:
+            return _NEVER_US
+        return -(-t_ns // 1000)
+
+    def move_clock(self, t_now_us: int) -> None:
+        """What ``advance(t_now_us)`` does when nothing is due by then (see ``next_event_us``)."""
+        t_ns = t_now_us * 1000
+        if self._t_first_ns is None:
+            self._t_first_ns = t_ns
+        if t_ns > self._t_now_ns:
+            self._t_now_ns = t_ns
 
     def queued(self) -> int:
         """Frames waiting in all TX queues (the one on the wire excluded; transfers not yet ready excluded)."""

@@ -72,6 +72,13 @@ class DirectLink:
             fs["empty_reads"] += 1
             self.last_arrival_us = _EMPTY
             return _EMPTY
+        if len(fifo) == 1 or fifo[1][0] > t_now_us:       # one sample: the usual 1 kHz read
+            t_arr, msg = fifo.popleft()
+            self.last_arrival_us = [t_arr]
+            self.stats["delivered"] += 1
+            if not fs["max_depth"]:
+                fs["max_depth"] = 1
+            return [msg]
         out = []
         arr = self.last_arrival_us = []
         while fifo and fifo[0][0] <= t_now_us:

@@ -76,6 +76,7 @@ _STAT_KEYS = ("sent", "delivered", "dropped", "corrupted", "rejected", "retransm
 _KELVIN = 273.15
 _NAN = float("nan")
 _NEVER = 1 << 62
+_EMPTY: list = []     # returned (never mutated) by the receives that find nothing
 _FIX_STATUS = {0: (0, 0, 0), 1: (0, 0, 0), 2: (2, 0, 0), 3: (3, 0, 0), 4: (3, 1, 0), 5: (3, 2, 0), 6: (3, 2, 1)}
 
 
@@ -157,6 +158,10 @@ class DroneCanLink:
         self._next_arrival = _NEVER           # earliest arrival waiting in any delivery heap
         self.last_arrival_us: list[int] = []  # arrival times of the last receive(), same order
         self._status_due = _NEVER             # earliest NodeStatus broadcast due
+        # a receive before _quiet_until finds nothing (no frame due on the bus, no arrival, no NodeStatus due):
+        # it only moves the bus clock, lazily (_clock_us, applied before the bus is next used or read)
+        self._quiet_until = 0
+        self._clock_us = -1
         b = dc.TYPES
         self._dt_imu, self._dt_mag, self._dt_sp, self._dt_st, self._dt_fix, self._dt_ns = (
             b[dc.RAW_IMU_ID], b[dc.MAG2_ID], b[dc.STATIC_PRESSURE_ID], b[dc.STATIC_TEMPERATURE_ID], b[dc.FIX2_ID],
@@ -195,6 +200,10 @@ class DroneCanLink:
             self._enqueue(t, node, dt, payload, (ticket, i == 0))
 
     def receive(self, t_now_us: int) -> list:
+        if t_now_us < self._quiet_until:      # _receive's quiet path, without the call (the 1 kHz poll)
+            self._clock_us = int(t_now_us)
+            self.last_arrival_us = _EMPTY
+            return _EMPTY
         return self._receive(t_now_us, KINDS)
 
     def pending(self) -> int:
@@ -202,6 +211,7 @@ class DroneCanLink:
 
     def summary(self) -> dict:
         """Everything worth a report: link stats, per kind, decoder errors, bus counters and load."""
+        self._sync_bus_clock()
         return {"stats": dict(self.stats), "kinds": {k: dict(v) for k, v in self.kind_stats.items()},
                 "rx_errors": dict(self.rx.errors), "bus": self.bus.summary(), "channel": dict(self.channel.stats)}
 
@@ -238,7 +248,16 @@ class DroneCanLink:
         if can_id is None:
             can_id = self._can_ids[key] = dc.make_can_id(self.priorities[dt.dtid], dt.dtid, node)
         frames = [(can_id, d) for d in dc.encode_transfer(payload, dt.base_crc, tid)]
+        self._sync_bus_clock()
         self.bus.enqueue(t, node, frames, tag)
+        if t < self._quiet_until:             # the next receive at or after t has work
+            self._quiet_until = t
+
+    def _sync_bus_clock(self) -> None:
+        """Apply the clock moves of the receives that found nothing to do (``_receive``'s quiet path)."""
+        if self._clock_us >= 0:
+            self.bus.move_clock(self._clock_us)
+            self._clock_us = -1
 
     def _status_until(self, t: int, new_node: int | None = None) -> None:
         period = self.node_status_period_us
@@ -285,6 +304,11 @@ class DroneCanLink:
     # ---------------- reception ----------------
     def _receive(self, t_now_us: int, kinds) -> list:
         t_now = int(t_now_us)
+        if t_now < self._quiet_until:         # the usual 1 kHz poll: nothing can have happened by now
+            self._clock_us = t_now
+            self.last_arrival_us = _EMPTY
+            return _EMPTY
+        self._sync_bus_clock()
         if t_now >= self._status_due:
             self._status_until(t_now)
         frames = self.bus.advance(t_now)
@@ -293,6 +317,7 @@ class DroneCanLink:
             for frame in frames:
                 on_frame(frame)
         if t_now < self._next_arrival:
+            self._quiet_until = min(self._next_arrival, self._status_due, self.bus.next_event_us())
             self.last_arrival_us = []
             return []
         out = []
@@ -305,6 +330,7 @@ class DroneCanLink:
                     out.append(heapq.heappop(h))
                 ks["delivered"] += len(out) - n0
         self._next_arrival = min((h[0][0] for h in self._heaps.values() if h), default=_NEVER)
+        self._quiet_until = min(self._next_arrival, self._status_due, self.bus.next_event_us())
         if not out:
             self.last_arrival_us = []
             return out
