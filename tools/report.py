@@ -163,7 +163,7 @@ def build_report(res, seed_source: str = "default", interrupted: bool = False) -
         "convergence_s": conv,
     }
     rep.update(metrics(res, conv))
-    keep = ("p50", "p99", "max", "runs", "budget_us", "overruns", "start_jitter_us", "load_pct")
+    keep = ("p50", "p99", "max", "runs", "idle", "budget_us", "overruns", "start_jitter_us", "load_pct")
     rep["timing_us"] = {k: {f: v.get(f) for f in keep} for k, v in res.timing_us.items()}
     rep["frame"] = res.frame
     rep["truth_source"] = getattr(res, "truth_source", "plant")
