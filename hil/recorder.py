@@ -32,6 +32,8 @@ class Recorder:
         self.tr_v = np.zeros((n, 3))
         self.es_row = np.full((n, SNAP_LEN), np.nan)     # the published snapshot
         self.valid = np.zeros(n, bool)
+        self._est: list = []        # (row, snapshot list) of the current block (a snapshot list is never mutated)
+        self._tb = None             # the block whose truth rows are in
         self.i = 0
         self.fw = fw
         self._snapshot = fw.snapshot
@@ -45,26 +47,48 @@ class Recorder:
             self.truth_log.after_block(tb)
 
     def row(self, t_us: int, tb, k: int) -> None:
-        """The 10 ms row at ``t_us`` (row ``k`` of the plant block ``tb``); the 10 Hz NEES epoch on its multiples."""
+        """The 10 ms row at ``t_us`` (row ``k`` of the plant block ``tb``); the 10 Hz NEES epoch on its multiples.
+
+        The harness calls it at every 10 ms tick of each block, in order (hil/run.py ``_loop``): the truth
+        columns of a block are copied at its first row, in one slice per column (four row copies per row
+        were most of the recorder's cost); the estimate is kept as the published snapshot list.
+        """
         if self.state_log is not None and t_us % CONSISTENCY_PERIOD_US == 0:
             self.state_log.record(t_us)
         i = self.i
         if i >= self.n_rows:
             return
-        self.t_us[i] = t_us
-        self.tr_q[i] = tb.q_nb[k]
-        self.tr_p[i] = tb.p_ned_m[k]
-        self.tr_v[i] = tb.v_ned_mps[k]
+        if tb is not self._tb:
+            self._flush_estimates()
+            self._block_truth(tb, i)
         if self.ext_truth is not None:
             self.ext_truth.record(i, t_us)
         if self.fw.initialised:
-            self.valid[i] = True
-            self.es_row[i] = self._snapshot()
+            self._est.append((i, self._snapshot()))
         self.i = i + 1
+
+    def _flush_estimates(self) -> None:
+        """The estimate rows kept since the last flush into their arrays (once per block: memory stays flat)."""
+        if self._est:
+            rows = [i for i, _ in self._est]
+            self.valid[rows] = True
+            self.es_row[rows] = [snap for _, snap in self._est]
+            self._est.clear()
+
+    def _block_truth(self, tb, i0: int) -> None:
+        """The truth rows of the block's 10 ms ticks, rows ``i0`` on (as many as the run has left)."""
+        self._tb = tb
+        sel = np.flatnonzero(tb.t_us % LOG_PERIOD_US == 0)[:self.n_rows - i0]
+        rows = slice(i0, i0 + sel.size)
+        self.t_us[rows] = tb.t_us[sel]
+        self.tr_q[rows] = tb.q_nb[sel]
+        self.tr_p[rows] = tb.p_ned_m[sel]
+        self.tr_v[rows] = tb.v_ned_mps[sel]
 
     def finish(self) -> dict:
         """The recorded rows as the result's arrays: t_us, truth, estimate, valid, truth_source, nees_note, logs."""
         n = self.i
+        self._flush_estimates()
         tr_q, tr_p, tr_v = self.tr_q[:n], self.tr_p[:n], self.tr_v[:n]
         es_q, es_v, es_p, es_se, es_sp = (np.ascontiguousarray(self.es_row[:n, SNAP[k]])
                                           for k in ("q", "v", "p", "sig_e", "sig_p"))
