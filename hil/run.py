@@ -238,17 +238,17 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         c1 = clock()
         # each message leaves its sensor at the true sample time (a timestamp-jump fault only
         # corrupts the stamp it carries); GNSS messages leave after the receiver's latency
-        imu_msgs = sensors.imu.process(tb)
-        out_msgs = [(model.process(tb), model.last_emit_us.tolist(), extra_us)
+        imu_emit_us, imu_msgs = sensors.imu.emit(tb)
+        out_msgs = [(*model.emit(tb), extra_us)
                     for model, extra_us in ((sensors.mag, 0), (sensors.baro, 0), (sensors.gnss, gnss_latency_us))]
         c2 = clock()
         if imu_send_block is not None:     # the direct wire takes a block in one call (same arrivals)
-            imu_send_block(sensors.imu.last_emit_us.tolist(), imu_msgs)
+            imu_send_block(imu_emit_us.tolist(), imu_msgs)
         else:
-            for t, s in zip(sensors.imu.last_emit_us.tolist(), imu_msgs, strict=True):
+            for t, s in zip(imu_emit_us.tolist(), imu_msgs, strict=True):
                 imu_link.send(t, s)
-        for msgs, emit_us, extra_us in out_msgs:
-            for t, s in zip(emit_us, msgs, strict=True):
+        for emit_us, msgs, extra_us in out_msgs:
+            for t, s in zip(emit_us.tolist(), msgs, strict=True):
                 can.send(t + extra_us, s)
         lk.flush(int(tb.t_us[-1]))      # links that encode in send-time order do it now (HIL)
         rec.after_block(tb)
@@ -256,12 +256,17 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         layer_ns["sensors"] += c2 - c1
         layer_ns["link_send"] += clock() - c2
         tb_t = tb.t_us
-        for k, t_us in enumerate(tb_t.tolist()):
-            if pace is not None:
+        if pace is None:                # lockstep: the 1 kHz loop without the pacing test
+            for k, t_us in enumerate(tb_t.tolist()):
+                tick_fn(t_us)
+                if t_us % LOG_PERIOD_US == 0:
+                    record(t_us, tb, k)
+        else:
+            for k, t_us in enumerate(tb_t.tolist()):
                 pace(t_us)
-            tick_fn(t_us)
-            if t_us % LOG_PERIOD_US == 0:
-                record(t_us, tb, k)
+                tick_fn(t_us)
+                if t_us % LOG_PERIOD_US == 0:
+                    record(t_us, tb, k)
         if srec is not None:
             srec.after_block(tb)       # the block's receives are in: drain them into the stream's columns
         tick += len(tb_t)

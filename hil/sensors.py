@@ -469,10 +469,15 @@ class ImuModel:
                 emit, out_t, out_g, out_a = emit[keep], out_t[keep], out_g[keep], out_a[keep]
         return ImuArrays(emit, out_t, out_g, out_a)
 
-    def process(self, tb: TruthBlock) -> list[ImuSample]:
+    def emit(self, tb: TruthBlock) -> tuple[np.ndarray, list[ImuSample]]:
+        """The block's samples and the true sample time at which each leaves the sensor (int64 µs)."""
         a = self.process_arrays(tb)
-        self.last_emit_us = a.emit_us
-        return [ImuSample(t, g, f) for t, g, f in zip(a.t_us.tolist(), a.gyro_b_rps, a.accel_b_mps2, strict=True)]
+        return a.emit_us, list(map(ImuSample, a.t_us.tolist(), a.gyro_b_rps, a.accel_b_mps2))
+
+    def process(self, tb: TruthBlock) -> list[ImuSample]:
+        """``emit``'s samples, the emit times left in ``last_emit_us`` (the older interface)."""
+        self.last_emit_us, msgs = self.emit(tb)
+        return msgs
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -532,12 +537,12 @@ class MagModel:
         self._fault_add, self._fault_post = _faults.split(faults)
         self._last = None
 
-    def process(self, tb: TruthBlock) -> list[MagSample]:
+    def emit(self, tb: TruthBlock) -> tuple[np.ndarray, list[MagSample]]:
+        """The block's messages and the true sample time at which each leaves the sensor (int64 µs)."""
         sel = _sample_index(tb.t_us, self.period_us)
         n = sel.shape[0]
         if n == 0:
-            self.last_emit_us = np.zeros(0, np.int64)
-            return []
+            return np.zeros(0, np.int64), []
         e = self._rng.standard_normal((n, 3))
         ts = tb.t_us[sel]
         extra_b = extra_n = self._none
@@ -555,8 +560,12 @@ class MagModel:
             self._last = {"field": m_b[-1].copy()}
             if keep is not None:
                 ts, t_out, m_b = ts[keep], t_out[keep], m_b[keep]
-        self.last_emit_us = ts
-        return [MagSample(t, m) for t, m in zip(t_out.tolist(), m_b, strict=True)]
+        return ts, [MagSample(t, m) for t, m in zip(t_out.tolist(), m_b, strict=True)]
+
+    def process(self, tb: TruthBlock) -> list[MagSample]:
+        """``emit``'s messages, the emit times left in ``last_emit_us`` (the older interface)."""
+        self.last_emit_us, msgs = self.emit(tb)
+        return msgs
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -613,12 +622,12 @@ class BaroModel:
                      self.cfg["lsb_pa"], p, temp)
         return p, temp
 
-    def process(self, tb: TruthBlock) -> list[BaroSample]:
+    def emit(self, tb: TruthBlock) -> tuple[np.ndarray, list[BaroSample]]:
+        """The block's messages and the true sample time at which each leaves the sensor (int64 µs)."""
         sel = _sample_index(tb.t_us, self.period_us)
         n = sel.shape[0]
         if n == 0:
-            self.last_emit_us = np.zeros(0, np.int64)
-            return []
+            return np.zeros(0, np.int64), []
         e = self._rng_white.standard_normal((n, 2))
         d = self._rng_drift.standard_normal(n)
         ts = tb.t_us[sel]
@@ -635,8 +644,12 @@ class BaroModel:
             self._last = {"pressure": p[-1].copy(), "temperature": temp[-1].copy()}
             if keep is not None:
                 ts, t_out, p, temp = ts[keep], t_out[keep], p[keep], temp[keep]
-        self.last_emit_us = ts
-        return [BaroSample(t, pp, tt) for t, pp, tt in zip(t_out.tolist(), p.tolist(), temp.tolist(), strict=True)]
+        return ts, [BaroSample(t, pp, tt) for t, pp, tt in zip(t_out.tolist(), p.tolist(), temp.tolist(), strict=True)]
+
+    def process(self, tb: TruthBlock) -> list[BaroSample]:
+        """``emit``'s messages, the emit times left in ``last_emit_us`` (the older interface)."""
+        self.last_emit_us, msgs = self.emit(tb)
+        return msgs
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -692,12 +705,12 @@ class GnssModel:
         n = p_ned_m.shape[0]
         return tuple(np.asarray(a, dtype=float).reshape(n) for a in (lat, lon, alt))
 
-    def process(self, tb: TruthBlock) -> list[GnssFix]:
+    def emit(self, tb: TruthBlock) -> tuple[np.ndarray, list[GnssFix]]:
+        """The block's messages and the true sample time at which each leaves the sensor (int64 µs)."""
         sel = _sample_index(tb.t_us, self.period_us)
         n = sel.shape[0]
         if n == 0:
-            self.last_emit_us = np.zeros(0, np.int64)
-            return []
+            return np.zeros(0, np.int64), []
         e_gm = self._rng_gm.standard_normal((n, 3))
         e_w = self._rng_white.standard_normal((n, 3))
         e_v = self._rng_vel.standard_normal((n, 3))
@@ -733,10 +746,14 @@ class GnssModel:
                 ts, t_out, lat, lon, alt, v = ts[keep], t_out[keep], lat[keep], lon[keep], alt[keep], v[keep]
                 fix_type, num_sats = fix_type[keep], num_sats[keep]
                 h_acc, v_acc, s_acc = h_acc[keep], v_acc[keep], s_acc[keep]
-        self.last_emit_us = ts
-        return [GnssFix(*row) for row in zip(t_out.tolist(), lat.tolist(), lon.tolist(), alt.tolist(), v,
+        return ts, [GnssFix(*row) for row in zip(t_out.tolist(), lat.tolist(), lon.tolist(), alt.tolist(), v,
                                              fix_type.tolist(), num_sats.tolist(), h_acc.tolist(), v_acc.tolist(),
                                              s_acc.tolist(), strict=True)]
+
+    def process(self, tb: TruthBlock) -> list[GnssFix]:
+        """``emit``'s messages, the emit times left in ``last_emit_us`` (the older interface)."""
+        self.last_emit_us, msgs = self.emit(tb)
+        return msgs
 
 
 # ---------------------------------------------------------------------------------------------------
