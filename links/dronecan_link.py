@@ -248,7 +248,8 @@ class DroneCanLink:
         if can_id is None:
             can_id = self._can_ids[key] = dc.make_can_id(self.priorities[dt.dtid], dt.dtid, node)
         frames = [(can_id, d) for d in dc.encode_transfer(payload, dt.base_crc, tid)]
-        self._sync_bus_clock()
+        if self._clock_us >= 0:
+            self._sync_bus_clock()
         self.bus.enqueue(t, node, frames, tag)
         if t < self._quiet_until:             # the next receive at or after t has work
             self._quiet_until = t

@@ -29,6 +29,7 @@ import binascii
 import struct
 
 _REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+_crc_hqx = binascii.crc_hqx
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 _MAGIC_V2 = 0xFD
@@ -45,13 +46,15 @@ def x25_crc(data: bytes, crc_extra: int | None = None) -> int:
 class FrameEncoder:
     """Packs one pymavlink message class from flat wire-order values (see the module docstring)."""
 
-    __slots__ = ("msg_id", "crc_extra", "_st", "name")
+    __slots__ = ("msg_id", "crc_extra", "_st", "name", "_mid", "_extra_rev")
 
     def __init__(self, cls):
         self.msg_id = int(cls.id)
         self.crc_extra = int(cls.crc_extra)
         self.name = cls.msgname
         self._st = cls.unpacker            # struct.Struct of the payload in wire order
+        self._mid = (self.msg_id & 0xFFFF, self.msg_id >> 16)
+        self._extra_rev = _REV8[self.crc_extra:self.crc_extra + 1]    # x25_crc's last byte, bit-reversed
 
     @staticmethod
     def wire_values(cls, **fields) -> tuple:
@@ -71,6 +74,7 @@ class FrameEncoder:
         except OverflowError:
             return None
         payload = payload.rstrip(b"\x00") or b"\x00"
-        mid = self.msg_id
-        head = _HEADER.pack(_MAGIC_V2, len(payload), 0, 0, seq, sysid, compid, mid & 0xFFFF, mid >> 16)
-        return head + payload + _CRC.pack(x25_crc(head[1:] + payload, self.crc_extra))
+        head = _HEADER.pack(_MAGIC_V2, len(payload), 0, 0, seq, sysid, compid, *self._mid)
+        # x25_crc(head[1:] + payload, crc_extra), inlined (this runs for every streamed message)
+        c = _crc_hqx(self._extra_rev, _crc_hqx((head[1:] + payload).translate(_REV8), 0xFFFF))
+        return head + payload + _CRC.pack((_REV8[c & 0xFF] << 8) | _REV8[c >> 8])
