@@ -183,7 +183,7 @@ class Firmware:
         imu_sent, imu_to_link, imu_to_driver, imu_fused, on_imu, est, sched = self._imu_path
         clock, t_frame, f0, k = sched.clock, sched.frame_t_us, sched.frame_start_ns, sched.target_scale
         t_drv = t_frame + k * (clock() - f0) * 1e-3
-        for s, t_arr in zip(msgs, self._imu_rx.last_arrival_us):     # same length (the port's contract)
+        for s, t_arr in zip(msgs, self._imu_rx.last_arrival_us, strict=True):
             if s.stamped:
                 t = s.t_us
                 imu_to_link(t_arr - t)
