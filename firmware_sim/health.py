@@ -54,6 +54,10 @@ AID_EVENTS = {
 }
 
 
+# row of each kind in the filter's status records (estimator.status.MEAS_KINDS order)
+_ROW = {k: i for i, k in enumerate(("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity"))}
+
+
 def flag_names(bits: int) -> list[str]:
     return [name for name, b in ALL_FLAGS.items() if bits & b]
 
@@ -78,20 +82,22 @@ class Health:
         bits = 0
         if f.initialised:
             st = f.status
-            names = ("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity")
-
-            def recent(kind):
-                i = names.index(kind)
-                return st[i]["t_fused_us"] >= 0 and t_us - int(st[i]["t_fused_us"]) <= self.timeout_us + 300_000
             bits |= ESTIMATOR_ATTITUDE
             if not est.attitude_only:
+                # the fusion times, one read of the column (per-record scalar reads were most of this 10 Hz task)
+                t_fused = st["t_fused_us"].tolist()
+                limit = self.timeout_us + 300_000
+
+                def recent(kind):
+                    t = t_fused[_ROW[kind]]
+                    return t >= 0 and t_us - int(t) <= limit
                 if recent("gnss_vel"):
                     bits |= ESTIMATOR_VELOCITY_HORIZ | ESTIMATOR_VELOCITY_VERT
                 if recent("gnss_pos"):
                     bits |= ESTIMATOR_POS_HORIZ_REL | ESTIMATOR_POS_HORIZ_ABS
                 if recent("baro") or recent("gnss_pos"):
                     bits |= ESTIMATOR_POS_VERT_ABS
-                rej = int(st[names.index("gnss_pos")]["n_rejected"])
+                rej = int(st["n_rejected"][_ROW["gnss_pos"]])
                 if rej > self._gnss_rejected_seen:
                     bits |= ESTIMATOR_GPS_GLITCH
                     self.counters["gnss_glitches"] += rej - self._gnss_rejected_seen
