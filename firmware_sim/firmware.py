@@ -12,7 +12,8 @@ Scheduler task table (fixed order; every task runs at the tick it is due, see fi
 
     drivers      1 kHz  mag, baro, GNSS from the sensor port → the estimator task's queues
     estimator    1 kHz  IMU samples from the IMU port → the filter (delayed horizon + output predictor)
-    telemetry    1 kHz  the MAVLink stream table (50 Hz ATTITUDE, 1 Hz HEARTBEAT, ...)
+    telemetry    1 kHz  the MAVLink stream table (50 Hz ATTITUDE, 1 Hz HEARTBEAT, ...); run only at the
+                        ticks a stream is due (``TelemetryTask.next_due_us``, the scheduler's ``due``)
     housekeeping 1 Hz   numeric health of the filter
     health       10 Hz  sensor health flags (SYS_STATUS, EKF_STATUS_REPORT)
     zenoh        50 Hz  state out (only with a zenoh session)
