@@ -12,8 +12,7 @@ Scheduler task table (fixed order; every task runs at the tick it is due, see fi
 
     drivers      1 kHz  mag, baro, GNSS from the sensor port → the estimator task's queues
     estimator    1 kHz  IMU samples from the IMU port → the filter (delayed horizon + output predictor)
-    telemetry    1 kHz  the MAVLink stream table (50 Hz ATTITUDE, 1 Hz HEARTBEAT, ...); run only at the
-                        ticks a stream is due (``TelemetryTask.next_due_us``, the scheduler's ``due``)
+    telemetry    1 kHz  the MAVLink stream table (50 Hz ATTITUDE, 1 Hz HEARTBEAT, ...)
     housekeeping 1 Hz   numeric health of the filter
     health       10 Hz  sensor health flags (SYS_STATUS, EKF_STATUS_REPORT)
     zenoh        50 Hz  state out (only with a zenoh session)
@@ -147,7 +146,7 @@ class Firmware:
         cfg, sched = self.cfg, self.sched
         sched.add("drivers", 1000, self._sensor_service)     # drivers_task's body, without the wrapper call
         sched.add("estimator", 1000, self.estimator_task)
-        sched.add("telemetry", 1000, self.telemetry_task, due=self.tele.next_due_us)   # runs when a stream is due
+        sched.add("telemetry", 1000, self.telemetry_task)
         sched.add("housekeeping", 1, self.est.housekeeping)   # HEARTBEAT is in the telemetry stream table
         sched.add("health", 10, self.health_task)
         if cfg.zenoh_listen or cfg.zenoh_connect:
@@ -202,6 +201,8 @@ class Firmware:
 
     def telemetry_task(self, t_us: int) -> None:
         tele = self.tele
+        if t_us < tele.next_due_us():         # no stream due: the stream table's own first test, one call less
+            return
         n = tele.n_attitude
         self._tele_tick(t_us)      # the stream table (1 ms resolution for MAV_CMD_SET_MESSAGE_INTERVAL)
         if tele.n_attitude != n:
