@@ -32,7 +32,7 @@ vibration      imu       sinusoidal vibration added before range clipping, so a 
                          clips the IMU (``accel_amplitude_g``, ``gyro_amplitude_dps``,
                          ``freq_hz``; per-axis phases 0, 120°, 240°)
 timestamp_jump any       the sample's timestamp is off by ``offset_ms`` (the true sampling
-                         time is unchanged: see ``last_emit_us`` on the models)
+                         time is unchanged: the models' ``emit`` returns it)
 ============== ========= =====================================================================
 
 Additive faults (spike, bias_step, mag_disturbance, vibration) enter the model before

@@ -77,12 +77,12 @@ def hil_steps(scenario: str, seed: int, duration_s: float,
         tb = plant.step_block(min(1000, n - done))
         if north_offset_m is not None:
             truth.update(state_quaternion_frames(tb, home, north_offset_m, mav))
-        imu = sensors.imu.process(tb)
-        for t, s in zip(sensors.imu.last_emit_us.tolist(), imu, strict=True):
+        imu_emit_us, imu = sensors.imu.emit(tb)
+        for t, s in zip(imu_emit_us.tolist(), imu, strict=True):
             link.send(t, s)
         for model, extra in ((sensors.mag, 0), (sensors.baro, 0), (sensors.gnss, sensors.gnss.latency_us)):
-            msgs = model.process(tb)
-            for t, s in zip(model.last_emit_us.tolist(), msgs, strict=True):
+            emit_us, msgs = model.emit(tb)
+            for t, s in zip(emit_us.tolist(), msgs, strict=True):
                 link.send(t + extra, s)
         link.flush(int(tb.t_us[-1]))
         done += len(tb.t_us)

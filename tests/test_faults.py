@@ -218,11 +218,11 @@ def test_timestamp_jump(truth, clean, sensor):
     assert np.array_equal(values(clean[sensor], sensor), values(out[sensor], sensor))
 
 
-def test_last_emit_us_keeps_the_true_sample_time(truth):
+def test_emit_time_keeps_the_true_sample_time(truth):
     s = suite(seed=11, faults=[{"kind": "timestamp_jump", "sensor": "imu", "offset_ms": 5.0, "t_start_s": 0.0,
                                 "t_end_s": 1.0}])
-    msgs = s.imu.process(truth[:100])
-    assert np.array_equal(s.imu.last_emit_us, truth.t_us[:100])
+    emit_us, msgs = s.imu.emit(truth[:100])
+    assert np.array_equal(emit_us, truth.t_us[:100])
     assert [m.t_us for m in msgs] == (truth.t_us[:100] + 5000).tolist()
 
 

@@ -72,7 +72,7 @@ def run_suite(suite: SensorSuite, truth: TruthBlock, block: int = 100) -> dict:
     out = {k: [] for k in ("imu", "mag", "baro", "gnss")}
     for tb in blocks(truth, block):
         for k, model in suite.models().items():
-            out[k].extend(model.process(tb))
+            out[k].extend(model.emit(tb)[1])
     return out
 
 
@@ -306,7 +306,7 @@ def test_flicker_gauss_markov_sum_is_flat_in_its_band():
 def test_mag_is_the_world_field_in_body_axes_plus_hard_iron(truth):
     cfg = dict(load_profile("default")["mag"], noise_gauss=0.0)
     m = MagModel(cfg, 5, M_NED)
-    msgs = m.process(truth)
+    msgs = m.emit(truth)[1]
     sel = truth.t_us % 20_000 == 0
     assert [s.t_us for s in msgs] == truth.t_us[sel].tolist()
     expect = quat_rotate_inv(truth.q_nb[sel], np.broadcast_to(M_NED, (sel.sum(), 3))) + m.hard_iron
@@ -321,13 +321,13 @@ def test_mag_soft_iron_is_symmetric_and_noise_has_its_sigma(truth):
     assert np.allclose(m.soft_iron, m.soft_iron.T) and not np.allclose(m.soft_iron, np.eye(3))
     a = MagModel(dict(load_profile("default")["mag"], rate_hz=1000), 2, M_NED)
     b = MagModel(dict(load_profile("default")["mag"], rate_hz=1000, noise_gauss=0.0), 2, M_NED)
-    d = np.array([s.m_b_gauss for s in a.process(truth)]) - np.array([s.m_b_gauss for s in b.process(truth)])
+    d = np.array([s.m_b_gauss for s in a.emit(truth)[1]]) - np.array([s.m_b_gauss for s in b.emit(truth)[1]])
     assert d.std() == pytest.approx(0.005, rel=0.05)
 
 
 def test_baro_is_isa_pressure_of_the_true_altitude(truth):
     cfg = dict(load_profile("default")["baro"], noise_m=0.0, drift_rw_m_rts=0.0)
-    msgs = BaroModel(cfg, 1, HOME[2]).process(truth)
+    msgs = BaroModel(cfg, 1, HOME[2]).emit(truth)[1]
     sel = truth.t_us % 20_000 == 0
     np.testing.assert_allclose([s.pressure_pa for s in msgs], pressure_from_altitude(HOME[2] - truth.p_ned_m[sel, 2]),
                                rtol=1e-13)
@@ -336,14 +336,14 @@ def test_baro_is_isa_pressure_of_the_true_altitude(truth):
     ends = []
     for s in range(200):
         b = BaroModel(cfg, s, HOME[2])
-        b.process(truth[:1000])
+        b.emit(truth[:1000])
         ends.append(b.drift_m)
     assert np.std(ends) == pytest.approx(0.1 * math.sqrt(1.0), rel=0.15)
 
 
 def test_baro_datasheet_quantisation_and_offset(truth):
     p = load_profile("pixhawk6x_like")["baro"]
-    msgs = BaroModel(p, 1, HOME[2]).process(truth)
+    msgs = BaroModel(p, 1, HOME[2]).emit(truth)[1]
     pa = np.array([s.pressure_pa for s in msgs])
     assert np.array_equal(pa, np.round(pa))                              # MS5611: 1 Pa steps
     offs = [BaroModel(p, s, HOME[2]).offset_pa for s in range(300)]
@@ -363,7 +363,7 @@ def test_gnss_fix_errors_round_trip_and_statistics():
     cfg = load_profile("default")["gnss"]
     tr = make_truth(1200.0, dt_us=100_000)            # truth at 10 Hz for 20 min: 6000 fixes at 5 Hz
     g = GnssModel(cfg, 4, HOME)
-    fixes = g.process(tr)
+    fixes = g.emit(tr)[1]
     sel = tr.t_us % 200_000 == 0
     assert len(fixes) == sel.sum() and all(f.fix_type == 3 and f.num_sats == 14 for f in fixes)
     ned = np.array(pymap3d.geodetic2ned([f.lat_deg for f in fixes], [f.lon_deg for f in fixes],
@@ -380,8 +380,8 @@ def test_gnss_fix_errors_round_trip_and_statistics():
 
 
 def test_gnss_datasheet_profiles_rate_fix_type_and_satellites(truth):
-    f9p = GnssModel(load_profile("rtk_bmi088")["gnss"], 1, HOME).process(truth)
+    f9p = GnssModel(load_profile("rtk_bmi088")["gnss"], 1, HOME).emit(truth)[1]
     assert len(f9p) == 30 and {f.fix_type for f in f9p} == {6}
     tr = make_truth(600.0, dt_us=100_000)
-    sats = np.array([f.num_sats for f in GnssModel(load_profile("pixhawk6x_like")["gnss"], 1, HOME).process(tr)])
+    sats = np.array([f.num_sats for f in GnssModel(load_profile("pixhawk6x_like")["gnss"], 1, HOME).emit(tr)[1]])
     assert 15 <= sats.mean() <= 25 and sats.std() > 0.5 and np.all(np.abs(np.diff(sats)) <= 1)

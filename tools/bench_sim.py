@@ -71,7 +71,7 @@ def _time_blocks(plant, suite, n_blocks: int) -> float:
     for _ in range(n_blocks):
         tb = plant.step_block(BLOCK)
         for m in models:
-            m.process(tb)
+            m.emit(tb)
     return (_clock_ns() - t0) / (n_blocks * BLOCK) / 1e3
 
 
