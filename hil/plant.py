@@ -194,7 +194,21 @@ def _stderr_to_log():
                 _log.debug("%s", text)
 
 
-class JsbsimPlant:
+class InProcessPlant:
+    """What the harness asks of every plant beside ``step_block`` (``hil.plant_worker.PlantWorker`` has the
+    same): a plant stepped in this process has nothing to wait for or to close, and its stepping time is in
+    the loop's own layers, so its ``step_ns`` (a worker's host time on its own core) stays 0."""
+
+    step_ns = 0
+
+    def wait_started(self) -> None:
+        """Nothing to wait for: the model was loaded and trimmed in ``start``."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+
+class JsbsimPlant(InProcessPlant):
     """JSBSim aircraft stepped at ``dt_us``, emitting :class:`~hil.truth.TruthBlock` s in the home NED.
 
     Usage::
@@ -509,7 +523,7 @@ class JsbsimPlant:
         return qc, vc, pc, lat, lon, alt
 
 
-class StaticPlant:
+class StaticPlant(InProcessPlant):
     """A vehicle at rest on the ground at home: no JSBSim, the truth is constant by construction.
 
     For the ``static`` scenario (Allan-variance style recordings through the whole pipeline):

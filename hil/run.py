@@ -167,8 +167,7 @@ def _build(cfg: RunConfig, home: tuple, n_ticks: int) -> _Rig:
     # step fails: an open zenoh session would keep the process alive after the error
     with ExitStack() as undo:
         plant = open_plant(sc, TICK_US, cfg.seed, blocks, plant_mode)
-        if hasattr(plant, "close"):
-            undo.callback(plant.close)
+        undo.callback(plant.close)
         rig = _build_after_plant(cfg, sc, home, plant, plant_mode, blocks, undo)
         undo.pop_all()                  # built: the run owns them now and closes them in _result
     return rig
@@ -304,7 +303,7 @@ def run(cfg: RunConfig) -> RunResult:
             ErrorTruthLog(rig.sensors)
     rec = Recorder(n_ticks, TICK_US, rig.fw, ext_truth, error_truth, consistency=cfg.consistency,
                    smooth=cfg.smooth)
-    if hasattr(rig.plant, "wait_started"):
+    if rig.plant is not None:
         rig.plant.wait_started()          # the worker's model load and trim belong to start-up
     startup_s = time.perf_counter() - t_start
     loop = _loop(cfg, rig, rec, n_ticks) if rig.stream is None else _replay_loop(cfg, rig, rec, n_ticks)
@@ -359,9 +358,10 @@ def _replay_loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict
 def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: float, startup_s: float) -> RunResult:
     """Close the plant, the firmware and the links, and assemble the run's result."""
     plant, fw, lk = rig.plant, rig.fw, rig.lk
-    if plant is not None and hasattr(plant, "close"):
+    worker_step_s = 0.0
+    if plant is not None:
         plant.close()
-    worker_step_s = getattr(plant, "step_ns", 0) * 1e-9
+        worker_step_s = plant.step_ns * 1e-9     # an in-process plant's stepping is in the loop's layers: 0
     loop_cpu_s = loop["cpu_s"] + worker_step_s     # the worker's core counts too: CPU cost, not waiting
     fw.close()
     if cfg.out_dir:

@@ -80,7 +80,7 @@ def smoothed_metrics(res, smoothed: dict, convergence_s: float) -> dict:
 
 def nees_summary(res, convergence_s: float) -> dict | None:
     """``{subset: {mean, dof, epochs}}`` over the 10 Hz epochs after convergence (ESKF runs; else None)."""
-    raw = getattr(res, "raw", None) or {}
+    raw = res.raw
     log, truth = raw.get("state_log"), raw.get("error_truth")
     if log is None or truth is None or log["t_us"].size == 0:
         return None
@@ -166,15 +166,15 @@ def build_report(res, seed_source: str = "default", interrupted: bool = False) -
     keep = ("p50", "p99", "max", "runs", "idle", "budget_us", "overruns", "start_jitter_us", "load_pct")
     rep["timing_us"] = {k: {f: v.get(f) for f in keep} for k, v in res.timing_us.items()}
     rep["frame"] = res.frame
-    rep["truth_source"] = getattr(res, "truth_source", "plant")
+    rep["truth_source"] = res.truth_source
     rep["nees"] = nees_summary(res, conv)
-    if getattr(res, "nees_note", None):
+    if res.nees_note:
         rep["nees_note"] = res.nees_note
     rep["nis"] = nis_summary(res)
     rep["latency_ms"] = res.latency_ms
     rep["layers_s"] = res.layers_s
     rep["plant"] = res.plant
-    rep["source"] = getattr(res, "source", {"kind": "plant"})
+    rep["source"] = res.source
     rep["counters"] = res.counters
     rep["fusion"] = res.fusion
     rep["links"] = res.links
@@ -197,7 +197,7 @@ def write_outputs(res, out_dir: Path, wall_start: float, seed_source: str = "def
     write_csv(out_dir / "truth.csv", TRUTH_COLS, res.t_us, truth)
     write_csv(out_dir / "estimate.csv", EST_COLS, res.t_us, est)
     rep = build_report(res, seed_source, interrupted)
-    sm = (getattr(res, "raw", None) or {}).get("smoothed")
+    sm = res.raw.get("smoothed")
     if sm is not None:
         se = sm["estimate"]
         write_csv(out_dir / "smoothed.csv", EST_COLS, res.t_us,
