@@ -182,5 +182,5 @@ class PackPlan:
 # The ESKF's packed arrays (eskf/kernels.py carves them; eskf.py owns them).
 ESKF_PACK = PackPlan(
     ("x", "xo", "prm", "acc", "var_min", "var_max", "P", "Pw", "imu_d", "mq_z", "mq_r", "wk"),
-    ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols", "status"),
+    ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols", "status", "imu_f"),
 )

@@ -105,6 +105,7 @@ INT_NAMES = (
     "n_mag_heading",     # 3-D magnetometer fusion fell back to heading only
     "n_mag_off",         # heading fusion fell back to none (mag fault)
     "n_mag_3d",          # returned to 3-D fusion after a fallback (its innovation passed the gate)
+    "hz_phase",          # the horizon engine's cursor between events (core/horizon.py: PH_*)
 )
 IV = {name: i for i, name in enumerate(INT_NAMES)}
 N_INTS = len(INT_NAMES)
@@ -138,6 +139,7 @@ IV_N_VEL_RESET = IV["n_vel_reset"]
 IV_N_MAG_HDG = IV["n_mag_heading"]
 IV_N_MAG_OFF = IV["n_mag_off"]
 IV_N_MAG_3D = IV["n_mag_3d"]
+IV_HZ_PHASE = IV["hz_phase"]
 
 
 def new_params(dtype) -> np.ndarray:

@@ -162,7 +162,7 @@ class Eskf(NavStateViews):
                   "var_max": (n,), "P": (n, n), "Pw": (n, n),
                   "imu_d": (ni, K.IMU_COLS), "mq_z": (nq, MAX_MEAS_DIM), "mq_r": (nq, MAX_MEAS_DIM),
                   "wk": K.work_shape(n, L.nx), "lay": L.lay.shape, "iv": (N_INTS,), "imu_t": (ni,),
-                  "mq_t": (nq,), "mq_k": (nq,), "hcols": (2 * K.MAX_HCOLS,),
+                  "mq_t": (nq,), "mq_k": (nq,), "hcols": (2 * K.MAX_HCOLS,), "imu_f": (ni,),
                   "status": (status_words(len(MEAS_KINDS), dtype),)}
         # every kernel array is a view of two buffers (layout.ESKF_PACK): one call from Python then
         # unboxes two arrays, not nineteen

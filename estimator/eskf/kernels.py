@@ -24,42 +24,35 @@ sample otherwise.
 import numpy as np
 from numba import njit
 
+from estimator.core.horizon import (
+    HZ_DONE,
+    HZ_FLUSH,
+    HZ_FUSE,
+    HZ_SAMPLE,
+    hz_accept,
+    hz_fused,
+    hz_next,
+    hz_push,
+    hz_replay,
+    hz_start,
+)
 from estimator.core.kernel_common import (
     add_bias_noise,
     fmat,
     fmat_nonrt,
     fvec,
     fvec_nonrt,
-    imu_sample_ok,
     ivec,
     ivec_nonrt,
-    queue_min,
-    queue_oldest_due,
-    queue_put,
-    ring_drop_through,
-    ring_push,
-    ring_tail,
     status_view,
 )
 from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG, BLK_COMP, BLK_GNSSB, BLK_POS, BLK_VEL, ESKF_PACK
 from estimator.core.params import (
-    IV_BAD_DT,
-    IV_BAD_IMU,
     IV_COUNT,
     IV_COV_N,
     IV_DECIM,
-    IV_DELAY,
-    IV_INIT,
     IV_MAG_MODE,
-    IV_MAX_DT,
-    IV_MEAS_BAD,
-    IV_MEAS_FULL,
-    IV_MEAS_LATE,
-    IV_MQ_MIN,
     IV_N_COVP,
-    IV_N_IMU,
-    IV_T_HOR,
-    IV_T_LAST,
     PRM_ACCEL_NOISE,
     PRM_GAP_ACCEL,
     PRM_GAP_RATE,
@@ -72,13 +65,13 @@ from estimator.core.params import (
     PRM_SECOND_ORDER,
 )
 from estimator.core.so3 import quat_exp_s, quat_expm1_s, quat_mul_s, quat_rot_s
-from estimator.core.status import MAX_MEAS_DIM, MEAS_GNSS_POS, MEAS_MAG
+from estimator.core.status import MEAS_GNSS_POS, MEAS_MAG
 from estimator.eskf.aid_control import aid_start, gnss_control, is_gnss, mag_control, mag_fallback_fuse
 from estimator.eskf.iterated_update import fuse_plain, iekf_applies, iekf_fuse, it_rows
 from estimator.eskf.second_order import second_order_means
 
 MAX_HCOLS = 12
-IMU_COLS = 7         # IMU ring rows: gyro (3), accel (3), 1 = sample / 0 = held across a gap
+IMU_COLS = 6         # IMU ring rows: gyro (3), accel (3); the gap flags are the engine's imu_f
 ACC_LEN = 7          # Σω (3), Σf (3), Σdt
 
 
@@ -429,19 +422,14 @@ def _flush_cov(x, P, Pw, lay, prm, iv, acc):
 
 @njit(cache=True)
 def _repropagate(x, xo, lay, prm, iv, imu_t, imu_d):
-    """xo ← x propagated through every buffered IMU sample after the horizon."""
+    """The exact output predictor: xo ← x propagated through every buffered IMU sample after the
+    horizon (the engine's hz_replay gives the rows and intervals)."""
     for k in range(x.shape[0]):
         xo[k] = x[k]
-    ni = imu_t.shape[0]
-    cnt = iv[IV_COUNT]
-    tail = ring_tail(iv, ni)
-    t_prev = iv[IV_T_HOR]
-    for k in range(cnt):
-        s = (tail + k) % ni
-        dt = _dt_s(x, imu_t[s] - t_prev)
+    for k in range(iv[IV_COUNT]):
+        s, dt_us = hz_replay(iv, imu_t, k)
         nominal_step(xo, lay, prm, imu_d[s, 0], imu_d[s, 1], imu_d[s, 2],
-                     imu_d[s, 3], imu_d[s, 4], imu_d[s, 5], dt)
-        t_prev = imu_t[s]
+                     imu_d[s, 3], imu_d[s, 4], imu_d[s, 5], _dt_s(x, dt_us))
 
 
 @njit(cache=True)
@@ -462,125 +450,65 @@ def _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, kind, t_us, z, r, va
     return code
 
 
-@njit(cache=True, inline="always")   # a thin loop: one compiled level fewer (see WORK_ROWS)
-def _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, var_min, var_max, t, iterated):
-    """Fuse every queued measurement with sample time ≤ t, oldest first; returns how many."""
-    n = 0
-    while iv[IV_MQ_MIN] <= t:
-        best = queue_oldest_due(mq_t, mq_k, t)
-        if best < 0:
-            iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
-            break
-        _flush_cov(x, P, Pw, lay, prm, iv, acc)
-        _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, mq_k[best], mq_t[best], mq_z[best], mq_r[best],
-                         var_min, var_max, iterated)
-        mq_k[best] = -1
-        iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
-        n += 1
-    return n
-
-
 @njit(cache=True, inline="always")   # compiled inside eskf_imu (and eskf_run_batch): one level fewer
 def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-              st, wk, hcols, var_min, var_max, t_us, g0, g1, g2, a0, a1, a2, iterated):
+              st, wk, hcols, var_min, var_max, imu_f, t_us, g0, g1, g2, a0, a1, a2, iterated):
     """Accept one IMU sample (sample time t_us, gyro rad/s, accel m/s², body FRD).
 
+    The driver of the horizon engine (core/horizon.py, gaps split at every queued measurement):
+    the engine buffers the sample and says what is due, this function does the arithmetic.
     Returns the number of fusions attempted at the horizon (≥ 0), or −1 if the sample was
-    rejected (non-finite or out of range; counted, nothing else changes).
+    rejected (non-finite, out of range or dt ≤ 0; counted, nothing else changes).
     """
     # inputs arrive as host floats: cast once to the filter dtype (a conversion, no arithmetic)
     T = x.dtype.type
-    g0, g1, g2, a0, a1, a2 = T(g0), T(g1), T(g2), T(a0), T(a1), T(a2)
-    if not imu_sample_ok(prm, g0, g1, g2, a0, a1, a2):
-        iv[IV_BAD_IMU] += 1
-        return -1
-    ni = imu_t.shape[0]
-    dt_us = t_us - iv[IV_T_LAST]
-    gap = iv[IV_N_IMU] > 0 and (dt_us <= 0 or dt_us > iv[IV_MAX_DT])
-    if dt_us <= 0 and iv[IV_N_IMU] > 0:
-        # time went backwards or repeated: drop the sample, keep filter time monotonic
-        iv[IV_BAD_DT] += 1
-        return -1
-    if gap:
-        iv[IV_BAD_DT] += 1
-    h = ring_push(iv, imu_t, t_us)      # full: the oldest sample falls off (only before init)
-    if gap:
-        # a gap or time jump: this sample is not integrated; the gap is bridged with the last
-        # good sample held (zero-order hold) and flagged, so P grows with the gap's noise too
-        hp = (h - 1) % ni
-        for k in range(6):
-            imu_d[h, k] = imu_d[hp, k]
-        imu_d[h, 6] = x.dtype.type(0.0)
-        g0, g1, g2 = imu_d[h, 0], imu_d[h, 1], imu_d[h, 2]
-        a0, a1, a2 = imu_d[h, 3], imu_d[h, 4], imu_d[h, 5]
-    else:
-        imu_d[h, 0] = g0
-        imu_d[h, 1] = g1
-        imu_d[h, 2] = g2
-        imu_d[h, 3] = a0
-        imu_d[h, 4] = a1
-        imu_d[h, 5] = a2
-        imu_d[h, 6] = x.dtype.type(1.0)
-    t_prev_out = iv[IV_T_LAST]
-    iv[IV_T_LAST] = t_us
-    iv[IV_N_IMU] += 1
-    if iv[IV_INIT] == 0:
-        return 0
+    code, t_prev_out, g0, g1, g2, a0, a1, a2 = hz_accept(iv, prm, imu_t, imu_f, imu_d, t_us,
+                                                         T(g0), T(g1), T(g2), T(a0), T(a1), T(a2))
+    if code <= 0:
+        return code
 
-    ig = lay[2 * BLK_BG]
+    ig, ib = lay[2 * BLK_BG], lay[2 * BLK_BA]
     prm[PRM_GYRO_MEAS_X] = g0
     prm[PRM_GYRO_MEAS_X + 1] = g1
     prm[PRM_GYRO_MEAS_X + 2] = g2
-    # output predictor: advance the current-time state by this sample
+    # output predictor: advance the current-time state by this sample (the held one across a gap)
     nominal_step(xo, lay, prm, g0, g1, g2, a0, a1, a2, _dt_s(x, t_us - t_prev_out))
 
-    # advance the delayed horizon
-    t_target = t_us - iv[IV_DELAY]
+    # advance the delayed horizon: the engine says what is due, in order
     nfused = 0
-    while iv[IV_COUNT] > 0:
-        tail = ring_tail(iv, ni)
-        ts = imu_t[tail]
-        if ts > t_target:
+    while True:
+        ev, s, t_a, t_b = hz_next(iv, imu_t, imu_f, mq_t, mq_k, 1)
+        if ev == HZ_DONE:
             break
-        iv[IV_COUNT] -= 1
-        # the buffered sample (rates h, specific force k) that the horizon integrates next
-        h0, h1, h2 = imu_d[tail, 0], imu_d[tail, 1], imu_d[tail, 2]
-        k0, k1, k2 = imu_d[tail, 3], imu_d[tail, 4], imu_d[tail, 5]
-        ib = lay[2 * BLK_BA]
-        if imu_d[tail, 6] > x.dtype.type(0.5):
-            dt = _dt_s(x, ts - iv[IV_T_HOR])
-            nominal_step(x, lay, prm, h0, h1, h2, k0, k1, k2, dt)
-            acc[0] += h0 - x[ig]
-            acc[1] += h1 - x[ig + 1]
-            acc[2] += h2 - x[ig + 2]
-            acc[3] += k0 - x[ib]
-            acc[4] += k1 - x[ib + 1]
-            acc[5] += k2 - x[ib + 2]
-            acc[6] += dt
-            iv[IV_COV_N] += 1
-            if iv[IV_COV_N] >= iv[IV_DECIM]:
-                _flush_cov(x, P, Pw, lay, prm, iv, acc)
-        else:
-            # bridge the gap with the held sample, stopping at every queued measurement inside it
-            # so each is fused at its own sample time, not at the end of the gap
+        if ev == HZ_FUSE:
             _flush_cov(x, P, Pw, lay, prm, iv, acc)
-            t_cur = iv[IV_T_HOR]
-            while True:
-                t_next = min(max(iv[IV_MQ_MIN], t_cur), ts)
-                if t_next > t_cur:
-                    dt = _dt_s(x, t_next - t_cur)
-                    nominal_step(x, lay, prm, h0, h1, h2, k0, k1, k2, dt)
-                    gap_cov(P, x, lay, prm, h0 - x[ig], h1 - x[ig + 1], h2 - x[ig + 2],
-                            k0 - x[ib], k1 - x[ib + 1], k2 - x[ib + 2], dt, Pw)
-                    t_cur = t_next
-                    iv[IV_T_HOR] = t_cur
-                if t_cur >= ts:
-                    break
-                nfused += _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
-                                    var_min, var_max, t_cur, iterated)
-        iv[IV_T_HOR] = ts
-        nfused += _fuse_due(x, P, Pw, prm, lay, iv, acc, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
-                            var_min, var_max, ts, iterated)
+            _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, mq_k[s], mq_t[s], mq_z[s], mq_r[s],
+                             var_min, var_max, iterated)
+            hz_fused(iv, mq_t, mq_k, s)
+            nfused += 1
+        elif ev == HZ_FLUSH:
+            _flush_cov(x, P, Pw, lay, prm, iv, acc)
+        else:
+            # the buffered sample (rates h, specific force k) that the horizon integrates next
+            h0, h1, h2 = imu_d[s, 0], imu_d[s, 1], imu_d[s, 2]
+            k0, k1, k2 = imu_d[s, 3], imu_d[s, 4], imu_d[s, 5]
+            dt = _dt_s(x, t_b - t_a)
+            nominal_step(x, lay, prm, h0, h1, h2, k0, k1, k2, dt)
+            if ev == HZ_SAMPLE:
+                acc[0] += h0 - x[ig]
+                acc[1] += h1 - x[ig + 1]
+                acc[2] += h2 - x[ig + 2]
+                acc[3] += k0 - x[ib]
+                acc[4] += k1 - x[ib + 1]
+                acc[5] += k2 - x[ib + 2]
+                acc[6] += dt
+                iv[IV_COV_N] += 1
+                if iv[IV_COV_N] >= iv[IV_DECIM]:
+                    _flush_cov(x, P, Pw, lay, prm, iv, acc)
+            else:
+                # a piece of a gap, bridged with the held sample (HZ_GAP)
+                gap_cov(P, x, lay, prm, h0 - x[ig], h1 - x[ig + 1], h2 - x[ig + 2],
+                        k0 - x[ib], k1 - x[ib + 1], k2 - x[ib + 2], dt, Pw)
     if nfused > 0:
         _repropagate(x, xo, lay, prm, iv, imu_t, imu_d)
     return nfused
@@ -589,18 +517,7 @@ def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, m
 @njit(cache=True, inline="always")   # under eskf_push: one compiled level fewer
 def eskf_push_meas(iv, mq_t, mq_k, mq_z, mq_r, kind, t_us, z, r, m):
     """Queue a measurement with its sample time. Returns 0, or a negative reject code."""
-    if kind < 0 or kind > 5 or m < 1 or m > MAX_MEAS_DIM:
-        iv[IV_MEAS_BAD] += 1
-        return -3
-    if iv[IV_INIT] != 0 and t_us < iv[IV_T_HOR]:
-        iv[IV_MEAS_LATE] += 1
-        return -1
-    if queue_put(mq_t, mq_k, mq_z, mq_r, kind, t_us, z, r, m) < 0:
-        iv[IV_MEAS_FULL] += 1
-        return -2
-    if t_us < iv[IV_MQ_MIN]:
-        iv[IV_MQ_MIN] = t_us
-    return 0
+    return hz_push(iv, mq_t, mq_k, mq_z, mq_r, kind, t_us, z, r, m, 5)
 
 
 @njit(cache=True, inline="always")   # under eskf_start_packed: one compiled level fewer
@@ -610,11 +527,7 @@ def eskf_start(x, xo, P, prm, lay, iv, imu_t, imu_d, mq_t, mq_k, t_us):
     Buffered IMU samples at or before t_us are dropped; the output state is propagated through
     the rest.
     """
-    ring_drop_through(iv, imu_t, t_us)
-    iv[IV_T_HOR] = t_us
-    iv[IV_INIT] = 1
-    iv[IV_COV_N] = 0
-    iv[IV_MQ_MIN] = queue_min(mq_t, mq_k)
+    hz_start(iv, imu_t, mq_t, mq_k, t_us)
     aid_start(iv, t_us)
     _repropagate(x, xo, lay, prm, iv, imu_t, imu_d)
 
@@ -650,7 +563,7 @@ def eskf_fuse_now(x, P, Pw, prm, lay, st, wk, hcols, var_min, var_max, kind, t_u
 
 @njit(cache=True)
 def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-                   st, wk, hcols, var_min, var_max, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
+                   st, wk, hcols, var_min, var_max, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
     """Run len(t_imu) IMU steps in one compiled call (replay, benchmarks, allocation tests).
 
     Measurement j is queued just before IMU step ``m_at[j]`` (its arrival), with sample time
@@ -664,7 +577,7 @@ def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq
             eskf_push_meas(iv, mq_t, mq_k, mq_z, mq_r, m_kind[j], m_t[j], m_z[j], m_r[j], m_dim[j])
             j += 1
         r = eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-                      st, wk, hcols, var_min, var_max, t_imu[k],
+                      st, wk, hcols, var_min, var_max, imu_f, t_imu[k],
                       imu[k, 0], imu[k, 1], imu[k, 2], imu[k, 3], imu[k, 4], imu[k, 5], iterated)
         if r > 0:
             total += r
@@ -683,6 +596,7 @@ S_X, S_XO, S_PRM, S_ACC, S_VMIN, S_VMAX = (_S[k] for k in ("x", "xo", "prm", "ac
 S_P, S_PW, S_IMUD, S_MQZ, S_MQR, S_WK = (_S[k] for k in ("P", "Pw", "imu_d", "mq_z", "mq_r", "wk"))
 S_LAY, S_IV, S_IMUT, S_MQT, S_MQK, S_HC, S_ST = (_S[k] for k in ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols",
                                                                  "status"))
+S_IMUF = _S["imu_f"]
 
 
 @njit(cache=True)
@@ -692,7 +606,7 @@ def unpack(fb, ib):
     return (x, fvec(fb, ib, S_XO), fmat(fb, ib, S_P), fmat(fb, ib, S_PW), fvec(fb, ib, S_PRM), ivec(ib, S_LAY),
             ivec(ib, S_IV), fvec(fb, ib, S_ACC), ivec(ib, S_IMUT), fmat(fb, ib, S_IMUD), ivec(ib, S_MQT),
             ivec(ib, S_MQK), fmat(fb, ib, S_MQZ), fmat(fb, ib, S_MQR), status_view(ivec(ib, S_ST), x),
-            fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN), fvec(fb, ib, S_VMAX))
+            fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN), fvec(fb, ib, S_VMAX), ivec(ib, S_IMUF))
 
 
 @njit(cache=True, _nrt=False, inline="always")   # views only: one compiled level fewer
@@ -703,17 +617,17 @@ def _unpack_nonrt(fb, ib):
             ivec_nonrt(ib, S_LAY), ivec_nonrt(ib, S_IV), fvec_nonrt(fb, ib, S_ACC), ivec_nonrt(ib, S_IMUT),
             fmat_nonrt(fb, ib, S_IMUD), ivec_nonrt(ib, S_MQT), ivec_nonrt(ib, S_MQK), fmat_nonrt(fb, ib, S_MQZ),
             fmat_nonrt(fb, ib, S_MQR), status_view(ivec_nonrt(ib, S_ST), x), fmat_nonrt(fb, ib, S_WK),
-            ivec_nonrt(ib, S_HC), fvec_nonrt(fb, ib, S_VMIN), fvec_nonrt(fb, ib, S_VMAX))
+            ivec_nonrt(ib, S_HC), fvec_nonrt(fb, ib, S_VMIN), fvec_nonrt(fb, ib, S_VMAX), ivec_nonrt(ib, S_IMUF))
 
 
 @njit(cache=True, _nrt=False)
 def eskf_imu(fb, ib, t_us, gyro, accel, iterated):
     """``eskf_step`` on the packed buffers: one IMU sample (µs; gyro rad/s, accel m/s², body FRD,
     3-vectors of any float dtype, cast to the filter dtype inside)."""
-    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax = \
+    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax, imu_f = \
         _unpack_nonrt(fb, ib)
     return eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax,
-                     t_us, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2], iterated)
+                     imu_f, t_us, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2], iterated)
 
 
 _fv, _fm, _iv = fvec_nonrt, fmat_nonrt, ivec_nonrt     # short names for the entry points below
@@ -760,7 +674,7 @@ def eskf_fuse_packed(fb, ib, kind, t_us, z, r, iterated):
 @njit(cache=True, _nrt=False)
 def eskf_run_batch_packed(fb, ib, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
     """``eskf_run_batch`` on the packed buffers."""
-    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax = \
+    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax, imu_f = \
         _unpack_nonrt(fb, ib)
     return eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
-                          vmin, vmax, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated)
+                          vmin, vmax, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated)
