@@ -18,6 +18,7 @@ from numba import njit
 from scipy.spatial.transform import Rotation
 
 from estimator.core import se23
+from estimator.core.layout import HDR_STRIDE, INEKF_PACK
 from estimator.core.params import IV, PRM
 from estimator.core.status import MEAS
 from estimator.eskf.filter import EskfConfig
@@ -493,7 +494,7 @@ def test_bad_imu_rejected_counted_state_unchanged(bad):
     key = "n_bad_dt" if bad == "time_back" else "n_bad_imu"
     assert f.counters()[key] == 1
     ib_expect = ib.copy()
-    ib_expect[ib[K.H_IV] + IV[key]] += 1
+    ib_expect[ib[HDR_STRIDE * INEKF_PACK.slot["iv"]] + IV[key]] += 1
     assert np.array_equal(f._fb, fb, equal_nan=True)
     assert np.array_equal(f._ib, ib_expect)
 

@@ -184,3 +184,10 @@ ESKF_PACK = PackPlan(
     ("x", "xo", "prm", "acc", "var_min", "var_max", "P", "Pw", "imu_d", "mq_z", "mq_r", "wk"),
     ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols", "status", "imu_f"),
 )
+
+# The InEKF's packed arrays (inekf/kernels.py carves them; inekf/filter.py owns them). xc, xoc: the
+# Kahan compensation of v and p for x and xo; acc holds the covariance accumulators and the origin.
+INEKF_PACK = PackPlan(
+    ("x", "xo", "xc", "xoc", "acc", "prm", "var_min", "var_max", "P", "wk", "imu_d", "mq_z", "mq_r"),
+    ("lay", "iv", "imu_t", "imu_f", "mq_t", "mq_k", "hcols"),
+)

@@ -13,12 +13,14 @@ Discrete (over the covariance interval Δt, with means of ω and f):
     P ← F P Fᵀ + Q_d,  Q_d = diag(σ_g², σ_a², σ_bg², σ_ba², ...)·Δt  (GM: σ²(1 − e^{−2Δt/τ}))
 F is applied by blocks (F's sparsity), never as a dense n×n product.
 
-Delayed fusion (PX4 EKF2's fusion horizon): the filter state ``x, P`` lives ``delay_us`` behind
-the newest IMU sample. IMU samples wait in a ring buffer; measurements wait in a queue tagged with
-their own sample time and are fused when the horizon reaches that time. The published
-current-time state ``xo`` is ``x`` propagated through the buffered IMU samples: it is recomputed
-exactly after each fusion (not blended as PX4's output-predictor does) and advanced by one
-sample otherwise.
+Delayed fusion (PX4 EKF2's fusion horizon, core/horizon.py's engine): the filter state ``x, P``
+lives ``delay_us`` behind the newest IMU sample. IMU samples wait in the engine's ring buffer;
+measurements wait in its queue tagged with their own sample time and are fused when the horizon
+reaches that time; an IMU gap is bridged in pieces that stop at every queued measurement inside
+it (``split_gaps`` = 1). ``eskf_step`` is the engine's driver: the engine says what is due, this
+module does the arithmetic. The published current-time state ``xo`` is ``x`` propagated through
+the buffered IMU samples: it is recomputed exactly after each fusion (not blended as PX4's
+output-predictor does) and advanced by one sample otherwise.
 """
 
 import numpy as np
@@ -85,13 +87,15 @@ WORK_ROWS = 41       # rows of the plain update; the iterated update's rows foll
 # Compile time: numba re-optimises every callee's code again inside each compiled caller (it links
 # the callees' modules in and runs the whole LLVM pipeline once per compiled function), so each
 # level of wrappers costs a full pass over everything below it. The functions with a single
-# compiled caller (eskf_step in eskf_imu, _fuse_due, _unpack_nonrt, eskf_push_meas, eskf_start,
+# compiled caller (eskf_step in eskf_imu, the horizon engine's hz_*, _unpack_nonrt, eskf_push_meas, eskf_start,
 # eskf.iterated_update.fuse_plain and _model, _work_views, gap_cov, horizon_mean_terms, the small helpers
 # of update.py and of eskf/aid_control.py) are inlined at the numba IR level instead. fuse_one stays
 # a compiled function: the pruning of ``iterated`` happens there, on its own argument. Inlining is
 # not free either: numba copies the callee's IR (and redoes its own inlining) at every inlined
-# call site, so a large callee with several sites (_fuse_controlled under the two _fuse_due sites
-# of eskf_step, mag_fallback_fuse) stays compiled. A literal argument (a constant such as a
+# call site, so a large callee with several sites (_fuse_controlled, called once in eskf_step but
+# eskf_step is inlined into eskf_imu and eskf_run_batch; mag_fallback_fuse) stays compiled. The
+# engine's reverse communication gives eskf_step one fusion site (it had two: the ordinary horizon
+# step and the gap bridge each inlined a fuse-due loop). A literal argument (a constant such as a
 # MEAS_* kind) to a compiled callee compiles a copy per literal value: pass np.int64(...).
 
 

@@ -26,8 +26,8 @@ from __future__ import annotations
 import numpy as np
 
 from estimator.core.align import initial_covariance, initial_nominal
-from estimator.core.layout import Block, StateLayout
-from estimator.core.params import IV, N_INTS, N_PARAMS, PRM
+from estimator.core.layout import INEKF_PACK, Block, StateLayout
+from estimator.core.params import IV, PRM
 from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, new_status
 from estimator.core.views import NavStateViews
 from estimator.eskf.filter import EskfConfig, apply_common_config, variance_limits
@@ -85,39 +85,13 @@ class Inekf(NavStateViews):
         self.layout = L = inekf_layout()
         self.dtype = dtype
         n, nx, ni, nq = L.ndx, L.nx, cfg.imu_buffer, cfg.meas_queue
-        hdr, nf = K.buffer_layout(nx, n, ni, nq)
-        self._ib = np.zeros(int(hdr[K.H_IEND]), np.int64)
-        self._ib[:K.N_HDR] = hdr
-        self._fb = np.zeros(nf, dtype)
-        h, fb, ib = hdr, self._fb, self._ib
-
-        def fv(key, size):
-            o = int(h[K.HDR[key]])
-            return fb[o:o + size]
-
-        def iv_(key, size):
-            o = int(h[K.HDR[key]])
-            return ib[o:o + size]
-
-        # named views into the packed buffers (the kernels carve the same offsets)
-        self.x = fv("f_x", nx)
-        self.xo = fv("f_xo", nx)
-        self.xc = fv("f_xc", K.N_COMP)
-        self.xoc = fv("f_xoc", K.N_COMP)
-        self.acc = fv("f_acc", K.ACC_LEN)
+        # named views into the packed buffers (layout.INEKF_PACK; the kernels carve the same views)
+        self._fb, self._ib, v = INEKF_PACK.allocate(dtype, K.buffer_shapes(nx, n, ni, nq))
+        self.x, self.xo, self.xc, self.xoc, self.acc = v["x"], v["xo"], v["xc"], v["xoc"], v["acc"]
         self.origin = self.acc[K.ACC_ORG:K.ACC_ORG + 3]
-        self.prm = fv("f_prm", N_PARAMS)
-        self.var_min = fv("f_vmin", n)
-        self.var_max = fv("f_vmax", n)
-        self.P = fv("f_P", n * n).reshape(n, n)
-        self.imu_d = fv("f_imud", 6 * ni).reshape(ni, 6)
-        self.mq_z = fv("f_mqz", MAX_MEAS_DIM * nq).reshape(nq, MAX_MEAS_DIM)
-        self.mq_r = fv("f_mqr", MAX_MEAS_DIM * nq).reshape(nq, MAX_MEAS_DIM)
-        self.lay = iv_("i_lay", K.N_LAY)
-        self.iv = iv_("i_iv", N_INTS)
-        self.imu_t = iv_("i_imut", ni)
-        self.mq_t = iv_("i_mqt", nq)
-        self.mq_k = iv_("i_mqk", nq)
+        self.prm, self.var_min, self.var_max, self.P = v["prm"], v["var_min"], v["var_max"], v["P"]
+        self.imu_d, self.mq_z, self.mq_r = v["imu_d"], v["mq_z"], v["mq_r"]
+        self.lay, self.iv, self.imu_t, self.mq_t, self.mq_k = v["lay"], v["iv"], v["imu_t"], v["mq_t"], v["mq_k"]
         self.lay[:] = L.lay
         self.mq_k[:] = -1
         self.iv[IV["meas_queue_min_us"]] = np.iinfo(np.int64).max
