@@ -662,7 +662,7 @@ def test_float32_kernels_take_float32_and_track_float64():
     t, g, f, m, q_true = constant_rate(30.0, np.array([0.2, -0.15, 0.3]), np.radians([10.0, -5.0, 40.0]), bias, 3)
     F64, q64 = _run_with_mag(t, g, f, m, heading=False, dtype=np.float64)
     F32, q32 = _run_with_mag(t, g, f, m, heading=False, dtype=np.float32)
-    # the compiled float32 kernel takes float32 buffers (fb, fm); mekf_step shares the same _step
+    # the compiled float32 kernel takes float32 buffers (fb); mekf_step shares the same _step
     # (its float32 compile is left to Mekf.warmup to keep this file's cold-cache time down)
     sigs = [s for s in K.mekf_run_batch.nopython_signatures if s.args[0].dtype.name == "float32"]
     assert sigs
@@ -707,7 +707,7 @@ def _one(F, t, g, a):
 @pytest.mark.parametrize("bad", ["nan_gyro", "inf_accel", "huge_gyro", "huge_accel", "dt_zero", "dt_back"])
 def test_bad_imu_sample_is_rejected_counted_and_state_untouched(dtype, bad):
     F = _started(dtype)
-    fb, fm = F._fb.copy(), F._fm.copy()
+    fb = F._fb.copy()
     t = F.t_us + 1000
     g, a = np.array([0.01, 0.0, 0.0]), np.array([0.0, 0.0, -G])
     if bad == "nan_gyro":
@@ -727,7 +727,7 @@ def test_bad_imu_sample_is_rejected_counted_and_state_untouched(dtype, bad):
     after = F.counters()
     key = "n_bad_dt" if bad.startswith("dt") else "n_bad_imu"
     assert after[key] == before[key] + 1
-    assert np.array_equal(F._fm, fm) and np.array_equal(F._fb, fb)     # x, P, history, work: all untouched
+    assert np.array_equal(F._fb, fb)     # x, P, history, work: all untouched
 
 
 @pytest.mark.parametrize("kind,z", [("mag", [np.nan, 0.0, 0.4]), ("heading", [np.inf]),

@@ -191,3 +191,10 @@ INEKF_PACK = PackPlan(
     ("x", "xo", "xc", "xoc", "acc", "prm", "var_min", "var_max", "P", "wk", "imu_d", "mq_z", "mq_r"),
     ("lay", "iv", "imu_t", "imu_f", "mq_t", "mq_k", "hcols"),
 )
+
+# The MEKF's packed arrays (mekf/kernels.py carves them; mekf/filter.py owns them). Its matrices are
+# row blocks n_cols(n) wide (mekf.kernels.buffer_shapes); its attitude history replaces the IMU ring.
+MEKF_PACK = PackPlan(
+    ("x", "prm", "acc", "wk", "var_min", "var_max", "P", "hist_q", "mq_z", "mq_r", "wm", "hist_a"),
+    ("lay", "iv", "hist_t", "mq_t", "mq_k", "hcols", "status"),
+)

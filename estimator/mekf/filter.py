@@ -26,9 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator.core.align import euler_to_quat_np, heading_from_mag, tilt_from_accel
-from estimator.core.layout import StateLayout, mekf_layout
+from estimator.core.layout import MEKF_PACK, StateLayout, mekf_layout
 from estimator.core.params import IV, MEKF_INT_NAMES, MIV, MPRM, N_MEKF_INTS, N_MEKF_PARAMS
-from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, status_dtype
 from estimator.mekf import kernels as K
 
 DEG = np.pi / 180.0
@@ -107,14 +107,11 @@ class Mekf:
         self.dtype = dtype
         n = L.ndx
         H, Q = cfg.history, cfg.meas_queue
-        flen = {"x": L.nx, "prm": N_MEKF_PARAMS, "acc": K.ACC_LEN, "wk": K.work_len(n, L.nx), "var_min": n,
-                "var_max": n}
-        mrows = {"P": n, "hist_q": H, "mq_z": Q, "mq_r": Q, "wm": K.work_rows(n), "hist_a": H}
-        ilen = {"lay": L.lay.shape[0], "iv": N_MEKF_INTS, "hist_t": H, "mq_t": Q, "mq_k": Q,
-                "hcols": K.MAX_HCOLS}
-        # every kernel array is a view of three buffers (see mekf.kernels: argument unboxing
+        # every kernel array is a view of two buffers (layout.MEKF_PACK: argument unboxing
         # dominates a per-sample call from Python otherwise)
-        self._fb, self._fm, self._ib, v = K.pack(dtype, flen, mrows, ilen, n, len(MEAS_KINDS))
+        self._fb, self._ib, v = MEKF_PACK.allocate(dtype, K.buffer_shapes(
+            n, L.nx, N_MEKF_PARAMS, N_MEKF_INTS, L.lay.shape[0], H, Q, len(MEAS_KINDS), dtype))
+        v["status"] = v["status"].view(status_dtype(dtype))
         self.x, self.P, self.prm, self.acc = v["x"], v["P"], v["prm"], v["acc"]
         self.hist_q, self.hist_a, self.mq_z, self.mq_r = v["hist_q"], v["hist_a"], v["mq_z"], v["mq_r"]
         self.var_min, self.var_max = v["var_min"], v["var_max"]
@@ -182,7 +179,7 @@ class Mekf:
         """
         v = v_ned_mps
         vv = self.cfg.vel_sigma_mps ** 2 if var is None else float(np.max(var))
-        return K.mekf_velocity_fix(self._fb, self._fm, self._ib, self._t(t_us), float(v[0]), float(v[1]),
+        return K.mekf_velocity_fix(self._fb, self._ib, self._t(t_us), float(v[0]), float(v[1]),
                                    float(v[2]), vv, self.cfg.kin_accel_sigma_mps2 ** 2, int(self.cfg.vel_window_us))
 
     def clear_kinematics(self) -> None:
@@ -197,7 +194,7 @@ class Mekf:
 
         Returns fusions attempted (≥ 0) or −1 if rejected (counted, state unchanged).
         """
-        return K.mekf_step(self._fb, self._fm, self._ib, t_us, gyro_b_rps, accel_b_mps2)
+        return K.mekf_step(self._fb, self._ib, t_us, gyro_b_rps, accel_b_mps2)
 
     def run_batch(self, t_us, gyro_b_rps, accel_b_mps2, q_out=None) -> int:
         """Run many IMU samples in one compiled call: t_us (N) int64, gyro/accel (N×3) float64.
@@ -213,7 +210,7 @@ class Mekf:
             q_out = np.zeros((0, 4), self.dtype)
         elif q_out.dtype != self.dtype or q_out.shape != (t.shape[0], 4) or not q_out.flags.c_contiguous:
             raise ValueError("q_out must be a C-contiguous N×4 array of the filter dtype")
-        return K.mekf_run_batch(self._fb, self._fm, self._ib, t, g, a, q_out)
+        return K.mekf_run_batch(self._fb, self._ib, t, g, a, q_out)
 
     def push(self, kind: str, t_us: int, z, var) -> int:
         """Queue measurement ``kind`` sampled at ``t_us``, with variances ``var``.

@@ -81,13 +81,17 @@ from numba import njit
 
 from estimator.core.kernel_common import (
     attitude_reset,
+    fmat_nonrt,
+    fvec_nonrt,
     imu_sample_ok,
+    ivec_nonrt,
     queue_oldest_due,
     queue_put,
     ring_tail,
     status_view,
+    status_words,
 )
-from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG
+from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG, MEKF_PACK
 from estimator.core.params import (
     IV_BAD_DT,
     IV_BAD_IMU,
@@ -132,7 +136,6 @@ from estimator.core.status import (
     MEAS_GRAVITY,
     MEAS_HEADING,
     MEAS_MAG,
-    status_dtype,
 )
 from estimator.core.update import kalman_update
 from estimator.models.gravity import gravity_model
@@ -177,7 +180,7 @@ NC = MAX_MEAS_DIM   # columns of the 2-D float buffer with the 6-state layout (s
 
 
 def n_cols(n: int) -> int:
-    """Columns of the 2-D float buffer ``fm``: P (n × n) is a row block of it, so it is n wide, and at
+    """Columns of the packed float matrices (P, history, queue rows, work rows): n wide for P and at
     least MAX_MEAS_DIM (measurement rows). NC for the 6-state layout, 9 with the accelerometer bias."""
     return max(n, MAX_MEAS_DIM)
 
@@ -548,91 +551,50 @@ def mekf_fuse(x, P, prm, lay, iv, acc, hist_t, hist_q, st, hcols, var_min, var_m
 # --------------------------------------------------------------------------------------------
 # The dispatcher unboxes every argument on every call from Python: ~0.2–0.3 µs per plain array and
 # ~0.6 µs for a structured (record) array (measured here), so a 17-array signature costs 3–5 µs per
-# call before any arithmetic. The class therefore keeps every float vector as a view of one flat
-# buffer ``fb``, every float matrix as a row block of one ``fm`` (NC columns, so each view is a
-# plain row slice: numba's reshape costs ~80 ns a view), and every int64 array -- including the
-# status records, reinterpreted with ``.view(status_dtype(dtype))`` -- as a view of one ``ib``. The
-# kernels carve the same views back from the header at the start of ``ib``.
+# call before any arithmetic. The class therefore keeps every float array as a view of one flat
+# buffer ``fb`` (matrices n_cols(n) wide) and every int64 array -- including the status records,
+# reinterpreted with ``.view(status_dtype(dtype))`` -- as a view of one ``ib``, laid out by
+# layout.MEKF_PACK (the PackPlan of every filter). The kernels carve the same views back from the
+# plan's header at the start of ``ib`` with kernel_common's intrinsic views (~6 ns, no reshape).
 # The two entry points (``mekf_step``, ``mekf_run_batch``) are compiled with ``_nrt=False``: the
 # arrays they receive then carry no NRT meminfo, so the ~40 views carved per call and every view
 # the callees take cost no atomic reference counting (measured here: ~50 ns per view with it, the
 # difference between 0.3 and 1.3 µs for a predict). Nothing in the MEKF allocates; with NRT off
 # an allocation in these two functions would not even compile.
-PACK_F = ("x", "prm", "acc", "wk", "var_min", "var_max")      # 1-D, in fb
-PACK_M = ("P", "hist_q", "mq_z", "mq_r", "wm", "hist_a")      # row blocks of fm (NC columns)
-PACK_I = ("lay", "iv", "hist_t", "mq_t", "mq_k", "hcols", "status")   # 1-D, in ib
-(PF_X, PF_PRM, PF_ACC, PF_WK, PF_VMIN, PF_VMAX) = range(len(PACK_F))
-(PM_P, PM_HQ, PM_MQZ, PM_MQR, PM_WM, PM_HA) = range(len(PACK_M))
-(PI_LAY, PI_IV, PI_HT, PI_MQT, PI_MQK, PI_HC, PI_ST) = range(len(PACK_I))
-HDR_M0 = 2 * len(PACK_F)                  # header: (offset, length) per entry, fb then fm then ib
-HDR_I0 = HDR_M0 + 2 * len(PACK_M)
-HDR_N = HDR_I0 + 2 * len(PACK_I)          # error-state dimension
-HDR_LEN = HDR_N + 1
+# The packed arrays: layout.MEKF_PACK, the PackPlan every filter uses (one float buffer ``fb``, one
+# int64 buffer ``ib``). The matrices keep the row blocks × n_cols(n) shape of the former 2-D buffer.
+_S = MEKF_PACK.slot
+S_X, S_PRM, S_ACC, S_WK, S_VMIN, S_VMAX = (_S[k] for k in ("x", "prm", "acc", "wk", "var_min", "var_max"))
+S_P, S_HQ, S_MQZ, S_MQR, S_WM, S_HA = (_S[k] for k in ("P", "hist_q", "mq_z", "mq_r", "wm", "hist_a"))
+S_LAY, S_IV, S_HT, S_MQT, S_MQK, S_HC, S_ST = (_S[k] for k in ("lay", "iv", "hist_t", "mq_t", "mq_k", "hcols",
+                                                                 "status"))
 
 
-def pack(dtype, float_len: dict, mat_rows: dict, int_len: dict, n: int, n_status: int):
-    """Allocate ``fb`` (1-D), ``fm`` (rows × NC) and ``ib`` (int64, with the status records) and
-    return (fb, fm, ib, views): views[name] are numpy views into them (matrices: rows × NC)."""
-    sd = status_dtype(dtype)
+def buffer_shapes(n: int, nx: int, n_params: int, n_ints: int, n_lay: int, history: int, n_meas: int,
+                  n_status: int, dtype) -> dict[str, tuple[int, ...]]:
+    """Shapes of the packed arrays for MEKF_PACK.allocate (matrices: rows × n_cols(n))."""
     nc = n_cols(n)
-    assert sd.itemsize % 8 == 0
-    int_len = dict(int_len, status=n_status * (sd.itemsize // 8))
-    fl = [int(float_len[k]) for k in PACK_F]
-    ml = [int(mat_rows[k]) for k in PACK_M]
-    il = [int(int_len[k]) for k in PACK_I]
-    fb = np.zeros(sum(fl), dtype)
-    fm = np.zeros((sum(ml), nc), dtype)
-    ib = np.zeros(HDR_LEN + sum(il), np.int64)
-    views = {}
-    o = 0
-    for k, (name, ln) in enumerate(zip(PACK_F, fl, strict=True)):
-        ib[2 * k], ib[2 * k + 1] = o, ln
-        views[name] = fb[o:o + ln]
-        o += ln
-    o = 0
-    for k, (name, ln) in enumerate(zip(PACK_M, ml, strict=True)):
-        ib[HDR_M0 + 2 * k], ib[HDR_M0 + 2 * k + 1] = o, ln
-        views[name] = fm[o:o + ln]
-        o += ln
-    o = HDR_LEN
-    for k, (name, ln) in enumerate(zip(PACK_I, il, strict=True)):
-        ib[HDR_I0 + 2 * k], ib[HDR_I0 + 2 * k + 1] = o, ln
-        views[name] = ib[o:o + ln]
-        o += ln
-    views["status"] = views["status"].view(sd)
-    ib[HDR_N] = n
-    return fb, fm, ib, views
+    return {"x": (nx,), "prm": (n_params,), "acc": (ACC_LEN,), "wk": (work_len(n, nx),), "var_min": (n,),
+            "var_max": (n,), "P": (n, nc), "hist_q": (history, nc), "mq_z": (n_meas, nc), "mq_r": (n_meas, nc),
+            "wm": (work_rows(n), nc), "hist_a": (history, nc), "lay": (n_lay,), "iv": (n_ints,),
+            "hist_t": (history,), "mq_t": (n_meas,), "mq_k": (n_meas,), "hcols": (MAX_HCOLS,),
+            "status": (status_words(n_status, dtype),)}
 
 
-@njit(cache=True)
-def _unpack(fb, fm, ib):
-    """The kernel arrays as views of the packed buffers: plain slices, no reshape (header slots are
-    compile-time constants; no helper takes them as arguments, since numba would compile one
-    specialisation per literal)."""
-    x = fb[ib[2 * PF_X]:ib[2 * PF_X] + ib[2 * PF_X + 1]]
-    prm = fb[ib[2 * PF_PRM]:ib[2 * PF_PRM] + ib[2 * PF_PRM + 1]]
-    acc = fb[ib[2 * PF_ACC]:ib[2 * PF_ACC] + ib[2 * PF_ACC + 1]]
-    wk = fb[ib[2 * PF_WK]:ib[2 * PF_WK] + ib[2 * PF_WK + 1]]
-    var_min = fb[ib[2 * PF_VMIN]:ib[2 * PF_VMIN] + ib[2 * PF_VMIN + 1]]
-    var_max = fb[ib[2 * PF_VMAX]:ib[2 * PF_VMAX] + ib[2 * PF_VMAX + 1]]
-    m = HDR_M0
-    n = ib[HDR_N]
-    P = fm[ib[m + 2 * PM_P]:ib[m + 2 * PM_P] + n]
-    hist_q = fm[ib[m + 2 * PM_HQ]:ib[m + 2 * PM_HQ] + ib[m + 2 * PM_HQ + 1]]
-    mq_z = fm[ib[m + 2 * PM_MQZ]:ib[m + 2 * PM_MQZ] + ib[m + 2 * PM_MQZ + 1]]
-    mq_r = fm[ib[m + 2 * PM_MQR]:ib[m + 2 * PM_MQR] + ib[m + 2 * PM_MQR + 1]]
-    wm = fm[ib[m + 2 * PM_WM]:ib[m + 2 * PM_WM] + ib[m + 2 * PM_WM + 1]]
-    hist_a = fm[ib[m + 2 * PM_HA]:ib[m + 2 * PM_HA] + ib[m + 2 * PM_HA + 1]]
-    o = HDR_I0
-    lay = ib[ib[o + 2 * PI_LAY]:ib[o + 2 * PI_LAY] + ib[o + 2 * PI_LAY + 1]]
-    iv = ib[ib[o + 2 * PI_IV]:ib[o + 2 * PI_IV] + ib[o + 2 * PI_IV + 1]]
-    hist_t = ib[ib[o + 2 * PI_HT]:ib[o + 2 * PI_HT] + ib[o + 2 * PI_HT + 1]]
-    mq_t = ib[ib[o + 2 * PI_MQT]:ib[o + 2 * PI_MQT] + ib[o + 2 * PI_MQT + 1]]
-    mq_k = ib[ib[o + 2 * PI_MQK]:ib[o + 2 * PI_MQK] + ib[o + 2 * PI_MQK + 1]]
-    hcols = ib[ib[o + 2 * PI_HC]:ib[o + 2 * PI_HC] + ib[o + 2 * PI_HC + 1]]
-    st = status_view(ib[ib[o + 2 * PI_ST]:ib[o + 2 * PI_ST] + ib[o + 2 * PI_ST + 1]], x)
-    wv = _views(wk, wm, n, x.shape[0])
-    return x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv
+@njit(cache=True, _nrt=False, inline="always")   # inlined into the _nrt=False entry points only
+def _unpack(fb, ib):
+    """The kernel arrays as views of the packed buffers (the intrinsic views of kernel_common:
+    no reshape, no reference counting)."""
+    x = fvec_nonrt(fb, ib, S_X)
+    P = fmat_nonrt(fb, ib, S_P)
+    wk = fvec_nonrt(fb, ib, S_WK)
+    wm = fmat_nonrt(fb, ib, S_WM)
+    st = status_view(ivec_nonrt(ib, S_ST), x)
+    wv = _views(wk, wm, P.shape[0], x.shape[0])
+    return (x, P, fvec_nonrt(fb, ib, S_PRM), ivec_nonrt(ib, S_LAY), ivec_nonrt(ib, S_IV), fvec_nonrt(fb, ib, S_ACC),
+            ivec_nonrt(ib, S_HT), fmat_nonrt(fb, ib, S_HQ), fmat_nonrt(fb, ib, S_HA), ivec_nonrt(ib, S_MQT),
+            ivec_nonrt(ib, S_MQK), fmat_nonrt(fb, ib, S_MQZ), fmat_nonrt(fb, ib, S_MQR), st, ivec_nonrt(ib, S_HC),
+            fvec_nonrt(fb, ib, S_VMIN), fvec_nonrt(fb, ib, S_VMAX), wv)
 
 
 # --------------------------------------------------------------------------------------------
@@ -786,7 +748,7 @@ def _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_
 
 
 @njit(cache=True, _nrt=False)
-def mekf_step(fb, fm, ib, t_us, gyro, accel):
+def mekf_step(fb, ib, t_us, gyro, accel):
     """Accept one IMU sample (sample time t_us, gyro rad/s, specific force m/s², body FRD).
 
     Predicts (attitude and covariance), fuses the window-mean accelerometer as gravity every
@@ -795,7 +757,7 @@ def mekf_step(fb, fm, ib, t_us, gyro, accel):
     out of range, or dt ≤ 0; counted, nothing else changes). gyro/accel: float64 3-vectors.
     """
     x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv = \
-        _unpack(fb, fm, ib)
+        _unpack(fb, ib)
     T = x.dtype.type
     return _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max,
                  wv, t_us, T(gyro[0]), T(gyro[1]), T(gyro[2]), T(accel[0]), T(accel[1]), T(accel[2]))
@@ -844,7 +806,7 @@ def mekf_set_kinematics(prm, iv, mode, t_us, v0, v1, v2):
 
 
 @njit(cache=True, _nrt=False)
-def mekf_velocity_fix(fb, fm, ib, t_us, v0, v1, v2, var_v, var_f, window_us):
+def mekf_velocity_fix(fb, ib, t_us, v0, v1, v2, var_v, var_f, window_us):
     """A velocity fix v_ned (m/s, variance ``var_v`` per axis) sampled at t_us ≤ the filter time.
 
     The tilt reference of a moving vehicle, with no assumption about its motion. Between two fixes
@@ -885,7 +847,7 @@ def mekf_velocity_fix(fb, fm, ib, t_us, v0, v1, v2, var_v, var_f, window_us):
     interval, −3 if it fell inside the current one, or −1 if it was refused or late.
     """
     x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv = \
-        _unpack(fb, fm, ib)
+        _unpack(fb, ib)
     T = x.dtype.type
     if iv[IV_INIT] == 0:
         return RET_REJECTED
@@ -994,7 +956,7 @@ def mekf_start(x, iv, acc, hist_t, hist_q, hist_a, lay, t_us):
 
 
 @njit(cache=True, _nrt=False)
-def mekf_run_batch(fb, fm, ib, t_arr, gyro, accel, q_out):
+def mekf_run_batch(fb, ib, t_arr, gyro, accel, q_out):
     """N predict (+ update) steps inside one compiled call over preallocated arrays (benchmark case).
 
     t_arr (N) int64 µs, gyro and accel (N×3, float64), q_out (N×4, or 0×4 to record nothing). With
@@ -1002,7 +964,7 @@ def mekf_run_batch(fb, fm, ib, t_arr, gyro, accel, q_out):
     The views are carved once per call, not per sample.
     """
     x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv = \
-        _unpack(fb, fm, ib)
+        _unpack(fb, ib)
     T = x.dtype.type
     ia = lay[2 * BLK_ATT]
     rec = q_out.shape[0] >= t_arr.shape[0]
