@@ -12,6 +12,7 @@ import pytest
 from numba import njit
 
 from estimator.core.layout import eskf_layout
+from estimator.core.params import IV_T_LAST
 from estimator.core.so3 import euler_to_quat, quat_log, quat_mul
 from estimator.eskf import kernels as K
 from estimator.eskf.filter import Eskf, fuse_direct
@@ -183,7 +184,7 @@ def test_bad_imu_sample_is_rejected_counted_and_state_untouched(bad):
         assert f.imu(400_000 + 1000, s[:3], s[3:]) == -1
     assert np.array_equal(f.x, snap[0]) and np.array_equal(f.xo, snap[1]) and np.array_equal(f.P, snap[2])
     assert f.counters()["n_bad_imu"] == 6
-    assert f.iv[K.IV_T_LAST] == snap[3][K.IV_T_LAST]
+    assert f.iv[IV_T_LAST] == snap[3][IV_T_LAST]
 
 
 @pytest.mark.parametrize("kind, dim", [("gnss_pos", 3), ("gnss_vel", 3), ("baro", 1), ("mag", 3)])
@@ -362,7 +363,7 @@ def test_packed_views_tile_the_two_buffers_and_match_the_kernel_views():
     fb, ib = f._fb, f._ib
     views = {name: getattr(f, name) for name in ("x", "xo", "P", "Pw", "prm", "acc", "var_min", "var_max", "imu_d",
                                                  "mq_z", "mq_r", "wk", "lay", "iv", "imu_t", "mq_t", "mq_k",
-                                                 "hcols")}
+                                                 "hcols", "imu_f")}
     # every named array is a view of fb (floats) or ib (ints), and together they tile each buffer
     cover_f = np.zeros(fb.size, int)
     cover_i = np.zeros(ib.size, int)

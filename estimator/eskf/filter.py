@@ -171,7 +171,7 @@ class Eskf(NavStateViews):
         self.acc, self.imu_d, self.mq_z, self.mq_r, self.wk = v["acc"], v["imu_d"], v["mq_z"], v["mq_r"], v["wk"]
         self.var_min, self.var_max = v["var_min"], v["var_max"]
         self.lay, self.iv, self.imu_t, self.mq_t = v["lay"], v["iv"], v["imu_t"], v["mq_t"]
-        self.mq_k, self.hcols = v["mq_k"], v["hcols"]
+        self.mq_k, self.hcols, self.imu_f = v["mq_k"], v["hcols"], v["imu_f"]
         self.status = v["status"].view(status_dtype(dtype))
         self.lay[:] = L.lay
         self.iv[:] = new_ints()

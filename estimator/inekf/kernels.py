@@ -97,7 +97,17 @@ from estimator.core.horizon import (
     hz_replay,
     hz_start,
 )
-from estimator.core.kernel_common import add_bias_noise, add_block, fmat, fvec, ivec, view2
+from estimator.core.kernel_common import (
+    add_bias_noise,
+    add_block,
+    fmat,
+    fmat_nonrt,
+    fvec,
+    fvec_nonrt,
+    ivec,
+    ivec_nonrt,
+    view2,
+)
 from estimator.core.layout import (
     BLK_ATT,
     BLK_BA,
@@ -928,8 +938,13 @@ def _repropagate(x, xc, xo, xoc, lay, prm, iv, imu_t, imu_d):
 
 FUSION_DUE = -2       # inekf_step: the horizon reached a queued measurement; call inekf_resume
 
+# The per-sample entry points (inekf_step, _horizon_advance, inekf_resume, inekf_push) are compiled
+# with ``_nrt=False`` and carve their views with kernel_common's intrinsics (~6 ns a view): the
+# buffers then carry no NRT meminfo, so no view in the call tree costs atomic reference counting.
+_fv, _fm, _iv = fvec_nonrt, fmat_nonrt, ivec_nonrt
 
-@njit(cache=True)
+
+@njit(cache=True, _nrt=False)
 def inekf_step(fb, ib, t_us, gyro, accel):
     """Accept one IMU sample (sample time t_us; gyro rad/s and accel m/s², body FRD, 3-vectors).
 
@@ -940,10 +955,10 @@ def inekf_step(fb, ib, t_us, gyro, accel):
     horizon is core/horizon.py's, with a gap bridged as one step (``split_gaps`` = 0).
     """
     T = fb.dtype.type
-    iv = ivec(ib, S_IV)
-    prm = fvec(fb, ib, S_PRM)
+    iv = _iv(ib, S_IV)
+    prm = _fv(fb, ib, S_PRM)
     code, t_prev_out, g0, g1, g2, a0, a1, a2 = hz_accept(
-        iv, prm, ivec(ib, S_IMUT), ivec(ib, S_IMUF), fmat(fb, ib, S_IMUD), t_us,
+        iv, prm, _iv(ib, S_IMUT), _iv(ib, S_IMUF), _fm(fb, ib, S_IMUD), t_us,
         T(gyro[0]), T(gyro[1]), T(gyro[2]), T(accel[0]), T(accel[1]), T(accel[2]))
     if code <= 0:
         return code
@@ -951,31 +966,31 @@ def inekf_step(fb, ib, t_us, gyro, accel):
     prm[PRM_GYRO_MEAS_X + 1] = g1
     prm[PRM_GYRO_MEAS_X + 2] = g2
     # output predictor: advance the current-time state by this sample (or the held one)
-    nominal_step(fvec(fb, ib, S_XO), fvec(fb, ib, S_XOC), ivec(ib, S_LAY), prm, g0, g1, g2, a0, a1, a2,
+    nominal_step(_fv(fb, ib, S_XO), _fv(fb, ib, S_XOC), _iv(ib, S_LAY), prm, g0, g1, g2, a0, a1, a2,
                  T(t_us - t_prev_out) * T(1e-6))
     if _horizon_advance(fb, ib):
         return FUSION_DUE
     return 0
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def _horizon_advance(fb, ib):
     """Move the delayed horizon through the buffered samples up to t_last − delay (the engine's
     HZ_SAMPLE / HZ_GAP events). Stops (returns True) when a queued measurement is due (HZ_FUSE)."""
     T = fb.dtype.type
-    iv = ivec(ib, S_IV)
-    imu_t = ivec(ib, S_IMUT)
+    iv = _iv(ib, S_IV)
+    imu_t = _iv(ib, S_IMUT)
     if not hz_pending(iv, imu_t):
         return False
-    imu_f = ivec(ib, S_IMUF)
-    mq_t = ivec(ib, S_MQT)
-    mq_k = ivec(ib, S_MQK)
-    imu_d = fmat(fb, ib, S_IMUD)
-    lay = ivec(ib, S_LAY)
-    prm = fvec(fb, ib, S_PRM)
-    x = fvec(fb, ib, S_X)
-    xc = fvec(fb, ib, S_XC)
-    acc = fvec(fb, ib, S_ACC)
+    imu_f = _iv(ib, S_IMUF)
+    mq_t = _iv(ib, S_MQT)
+    mq_k = _iv(ib, S_MQK)
+    imu_d = _fm(fb, ib, S_IMUD)
+    lay = _iv(ib, S_LAY)
+    prm = _fv(fb, ib, S_PRM)
+    x = _fv(fb, ib, S_X)
+    xc = _fv(fb, ib, S_XC)
+    acc = _fv(fb, ib, S_ACC)
     ig, iba = lay[2 * BLK_BG], lay[2 * BLK_BA]
     us = T(1e-6)
     while True:
@@ -1004,7 +1019,7 @@ def _horizon_advance(fb, ib):
             _cov_packed(fb, ib, T(0.0))
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def inekf_resume(fb, ib, st):
     """After FUSION_DUE: fuse what is due, finish the horizon advance, re-run the output predictor.
 
@@ -1015,8 +1030,8 @@ def inekf_resume(fb, ib, st):
         nf += _fuse_due(fb, ib, st)
         if not _horizon_advance(fb, ib):
             break
-    _repropagate(fvec(fb, ib, S_X), fvec(fb, ib, S_XC), fvec(fb, ib, S_XO), fvec(fb, ib, S_XOC), ivec(ib, S_LAY),
-                 fvec(fb, ib, S_PRM), ivec(ib, S_IV), ivec(ib, S_IMUT), fmat(fb, ib, S_IMUD))
+    _repropagate(_fv(fb, ib, S_X), _fv(fb, ib, S_XC), _fv(fb, ib, S_XO), _fv(fb, ib, S_XOC), _iv(ib, S_LAY),
+                 _fv(fb, ib, S_PRM), _iv(ib, S_IV), _iv(ib, S_IMUT), _fm(fb, ib, S_IMUD))
     return nf
 
 
@@ -1052,11 +1067,11 @@ def _fuse_due(fb, ib, st):
     return nf
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)
 def inekf_push(fb, ib, kind, t_us, z, r, m):
     """Queue a measurement with its sample time. Returns 0, or −1 (older than the horizon),
     −2 (queue full), −3 (unknown kind or bad dimension); each reject is counted."""
-    return hz_push(ivec(ib, S_IV), ivec(ib, S_MQT), ivec(ib, S_MQK), fmat(fb, ib, S_MQZ), fmat(fb, ib, S_MQR),
+    return hz_push(_iv(ib, S_IV), _iv(ib, S_MQT), _iv(ib, S_MQK), _fm(fb, ib, S_MQZ), _fm(fb, ib, S_MQR),
                    kind, t_us, z, r, m, MEAS_MAG)
 
 
