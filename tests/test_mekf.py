@@ -667,7 +667,7 @@ def test_float32_kernels_take_float32_and_track_float64():
     sigs = [s for s in K.mekf_run_batch.nopython_signatures if s.args[0].dtype.name == "float32"]
     assert sigs
     for s in sigs:
-        assert s.args[0].dtype.name == "float32" and s.args[1].dtype.name == "float32"
+        assert s.args[0].dtype.name == "float32" and s.args[1].dtype.name == "int64"   # fb, ib
     assert [s for s in K.mekf_push_meas.nopython_signatures if s.args[4].dtype.name == "float32"]  # mq_z
     assert F32.x.dtype == np.float32 and F32.P.dtype == np.float32
     assert F32.status.dtype["nis"] == np.float32
