@@ -164,7 +164,7 @@ class Eskf(NavStateViews):
                   "var_max": (n,), "P": (n, n), "Pw": (n, n),
                   "imu_d": (ni, K.IMU_COLS), "mq_z": (nq, MAX_MEAS_DIM), "mq_r": (nq, MAX_MEAS_DIM),
                   "wk": K.work_shape(n, L.nx), "lay": L.lay.shape, "iv": (N_INTS,), "imu_t": (ni,),
-                  "mq_t": (nq,), "mq_k": (nq,), "hcols": (2 * K.MAX_HCOLS,),
+                  "mq_t": (nq,), "mq_k": (nq,), "hcols": (2 * K.MAX_HCOLS,), "imu_f": (ni,),
                   "status": (status_words(len(MEAS_KINDS), dtype),)}
         # every kernel array is a view of two buffers (layout.ESKF_PACK): one call from Python then
         # unboxes two arrays, not nineteen
@@ -173,7 +173,7 @@ class Eskf(NavStateViews):
         self.acc, self.imu_d, self.mq_z, self.mq_r, self.wk = v["acc"], v["imu_d"], v["mq_z"], v["mq_r"], v["wk"]
         self.var_min, self.var_max = v["var_min"], v["var_max"]
         self.lay, self.iv, self.imu_t, self.mq_t = v["lay"], v["iv"], v["imu_t"], v["mq_t"]
-        self.mq_k, self.hcols = v["mq_k"], v["hcols"]
+        self.mq_k, self.hcols, self.imu_f = v["mq_k"], v["hcols"], v["imu_f"]
         self.status = v["status"].view(status_dtype(dtype))
         self.lay[:] = L.lay
         self.iv[:] = new_ints()
