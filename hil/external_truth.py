@@ -38,10 +38,9 @@ class ExternalTruth:
     @classmethod
     def for_links(cls, lk, home, n_rows: int) -> ExternalTruth | None:
         """One for a ``hil_tcp`` link set, else None (the run keeps the plant's truth untouched)."""
-        src = getattr(lk, "imu_tx", None)
-        if getattr(lk, "mapping", None) != "hil_tcp" or not hasattr(src, "truth_at"):
+        if lk.mapping != "hil_tcp":
             return None
-        return cls(src, home, n_rows)
+        return cls(lk.imu_tx, home, n_rows)          # the PX4 simulator link keeps the simulator's truth
 
     def record(self, i: int, t_us: int) -> None:
         """Row ``i`` at ``t_us``: the newest simulator truth at or before it (nothing if none yet)."""

@@ -239,7 +239,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     clock = time.perf_counter_ns
     layer_ns = {"plant": 0, "sensors": 0, "link_send": 0}
     pace = fw.pace if cfg.realtime else None
-    imu_send_block = getattr(imu_link, "send_block", None)
+    imu_send_block = imu_link.send_block       # every IMU link takes a block (links/ports.py SharedLink)
     tick_fn = fw.tick
     record = rec.row
     stop = cfg.stop or (lambda: False)
@@ -254,11 +254,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         out_msgs = [(*model.emit(tb), extra_us)
                     for model, extra_us in ((sensors.mag, 0), (sensors.baro, 0), (sensors.gnss, gnss_latency_us))]
         c2 = clock()
-        if imu_send_block is not None:     # the direct wire takes a block in one call (same arrivals)
-            imu_send_block(imu_emit_us.tolist(), imu_msgs)
-        else:
-            for t, s in zip(imu_emit_us.tolist(), imu_msgs, strict=True):
-                imu_link.send(t, s)
+        imu_send_block(imu_emit_us.tolist(), imu_msgs)
         for emit_us, msgs, extra_us in out_msgs:
             for t, s in zip(emit_us.tolist(), msgs, strict=True):
                 can.send(t + extra_us, s)

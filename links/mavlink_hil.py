@@ -55,7 +55,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from .channel import Channel, ChannelConfig
 from .mavlink_fast import FrameEncoder, x25_crc
 from .messages import BaroSample, GnssFix, ImuSample, MagSample
-from .ports import SplitPort, split_port
+from .ports import SharedLink
 
 __all__ = ["HilLink", "SIM_SYSTEM_ID", "SIM_COMPONENT_ID", "IMU_BITS", "MAG_BITS", "BARO_BITS", "TEMP_BIT"]
 
@@ -102,7 +102,7 @@ def _clip_int(x: float, lo: int, hi: int, bad: int) -> int:
     return min(max(int(round(x)), lo), hi) if math.isfinite(x) else bad
 
 
-class HilLink:
+class HilLink(SharedLink):
     def __init__(self, name: str = "hil", rng: np.random.Generator | None = None, *,
                  channel: ChannelConfig | None = None, gnss_speed_acc_mps: float = 0.3,
                  deadline_us: int | None = None, system_id: int = SIM_SYSTEM_ID,
@@ -133,9 +133,6 @@ class HilLink:
         self.on_other = None              # callable(msg) -> bool: takes a valid frame of another type (hil_tcp)
 
     # ---------------- interface ----------------
-    def port(self, kind: str) -> SplitPort:
-        return split_port(self, kind)
-
     def send(self, t_send_us: int, msg) -> None:
         order = _ORDER.get(type(msg))
         if order is None:

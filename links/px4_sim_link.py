@@ -53,7 +53,7 @@ from collections import deque
 
 from .hil_tcp import PX4_SIM_PORT, Px4SimulatorClient, SimulatorLinkError
 from .messages import GnssFix, ImuSample
-from .ports import SplitPort, split_port
+from .ports import SharedLink
 
 __all__ = ["Px4SimLink", "parse_sim_address", "PX4_SIM_PORT"]
 
@@ -71,7 +71,7 @@ def parse_sim_address(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
-class Px4SimLink:
+class Px4SimLink(SharedLink):
     def __init__(self, name: str = "px4_sim", host: str = "127.0.0.1", port: int = PX4_SIM_PORT, *,
                  connect_timeout_s: float = 10.0, wait_s: float = 2.0, stall_after: int = 3,
                  gnss_speed_acc_mps: float = 0.3):
@@ -101,9 +101,6 @@ class Px4SimLink:
         self.truth_received = 0
 
     # ---------------- interface ----------------
-    def port(self, kind: str) -> SplitPort:
-        return split_port(self, kind)
-
     def send(self, t_send_us: int, msg) -> None:
         """The run's own plant samples are not used: the external simulator provides the sensors."""
         self.ignored += 1

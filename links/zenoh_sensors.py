@@ -53,7 +53,7 @@ import threading
 import time
 
 from .messages import BaroSample, GnssFix, ImuSample, MagSample
-from .ports import SplitPort, split_port
+from .ports import SharedLink
 from .zenoh_link import (
     BARO,
     DEFAULT_VEHICLE,
@@ -84,7 +84,7 @@ def _free_loopback_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-class ZenohSensorLink:
+class ZenohSensorLink(SharedLink):
     def __init__(self, name: str = "zenoh", vehicle: str = DEFAULT_VEHICLE, *, listen: str | None = None,
                  latency_us: int = 0, wait_s: float = 1.0, stall_after: int = 3, open_timeout_s: float = 5.0):
         if isinstance(latency_us, bool) or not isinstance(latency_us, int) or latency_us < 0:
@@ -170,9 +170,6 @@ class ZenohSensorLink:
             self._cv.notify_all()
 
     # ---------------- interface ----------------
-    def port(self, kind: str) -> SplitPort:
-        return split_port(self, kind)
-
     def send(self, t_send_us: int, msg) -> None:
         kind = _KIND_OF.get(type(msg))
         if kind is None:
