@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from filterpy.kalman import FixedLagSmoother, KalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+from filterpy.kalman import FixedLagSmoother, MerweScaledSigmaPoints, UnscentedKalmanFilter
 from filterpy.kalman import rts_smoother as fp_rts
 from reference_systems import constant_velocity_2d, rel_err
 

@@ -1,1 +1,35 @@
-"""Linear reference filters and smoothers: textbook equations as plain functions (filled in below)."""
+"""Linear reference filters and smoothers: the textbook equations as plain, documented functions.
+
+They are the ground truth for the equivalence tests (tests/test_reference_*.py check each against
+FilterPy, scipy or the exact KF) and a user can call them directly. Plain numpy, functions not
+classes, arguments never modified, float32 or float64 following the inputs; only ``van_loan`` is
+compiled (numba, ``cache=True``, no fastmath). Shapes: state (n,), covariance (n, n), measurement
+(m,), points/ensembles/particles as rows (N, n). Each module's docstring states its equations.
+
+=================  ==========================================================  ======================================
+module             functions                                                   reference for / checked against
+=================  ==========================================================  ======================================
+``kf``             kf_predict, kf_update (Joseph), kf_filter                   FilterPy ``KalmanFilter``
+``information``    info_predict, info_update, info_from_moments,               FilterPy ``InformationFilter``
+                   moments_from_info
+``sigma_points``   merwe_points, cubature_points, sigma_points,                FilterPy ``MerweScaledSigmaPoints``;
+                   unscented_transform (central form for Wc₀ < 0),             CKF = UKF(α=1, β=0, κ=0)
+                   cross_covariance
+``ukf``            ukf_predict, ukf_update (UKF or CKF by point set)           ``UnscentedKalmanFilter``,
+                                                                               ``CubatureKalmanFilter``
+``srukf``          srukf_predict, srukf_update (Joseph-QR or downdate),        the UKF; ``SquareRootKalmanFilter``;
+                   cholupdate, qr_lower                                        float32 stress case
+``enkf``           enkf_init, enkf_predict (inflation), enkf_update            the KF within its Monte Carlo error
+                   (perturbed obs), ensemble_moments
+``pf``             pf_init, pf_predict, pf_update, pf_weight, pf_estimate,     the KF on a 1-D problem
+                   systematic_resample, roughen, effective_sample_size,
+                   gaussian_likelihood
+``hinf``           hinf_step (Simon's n×n form, predictor form)                FilterPy ``HInfinityFilter``; KF at θ=0
+``ud``             ud_factor, ud_to_cov, bierman_scalar, bierman_update,       the Joseph KF; float32 stress case
+                   thornton_predict, ud_predict
+``rts``            rts_smooth, urts_smooth                                     ``rts_smoother``,
+                                                                               ``UnscentedKalmanFilter.rts_smoother``
+``fixed_lag``      fixed_lag_smooth (exact x̂ₖ|ₖ₊L)                             the RTS of each window
+``van_loan``       expm_into, van_loan_into (compiled), expm, van_loan          ``scipy.linalg.expm``
+=================  ==========================================================  ======================================
+"""

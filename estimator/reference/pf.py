@@ -1,7 +1,8 @@
 """Bootstrap particle filter: systematic resampling when ESS < N/2, then roughening (Gordon et al. 1993).
 
-Particles ``X`` (N, n), normalised weights ``w`` (N,). ``fx`` maps all particles at once, (N, n) → (N, n); the likelihood
-``lik(z, X) -> (N,)`` on all of them at once. All randomness from the ``Generator`` passed in.
+Particles ``X`` (N, n), normalised weights ``w`` (N,). ``fx`` maps all particles at once,
+(N, n) → (N, n); the likelihood ``lik(z, X) -> (N,)`` weighs all of them at once.
+All randomness comes from the ``Generator`` passed in.
 
     predict:    Xᵢ ← f(Xᵢ) + wᵢ,  wᵢ ~ N(0, Q)
     update:     wᵢ ← wᵢ p(z | Xᵢ) / Σⱼ wⱼ p(z | Xⱼ)
@@ -33,7 +34,9 @@ def pf_predict(X: np.ndarray, fx: Fn, Q: np.ndarray, rng: np.random.Generator) -
 
 
 def gaussian_likelihood(hx: Fn, R: np.ndarray) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
-    """``lik(z, X)`` for z = h(x) + v, v ~ N(0, R), ``hx`` mapping (N, n) → (N, m) (unnormalised: constants cancel in the weights)."""
+    """``lik(z, X)`` for z = h(x) + v, v ~ N(0, R), ``hx`` mapping (N, n) → (N, m).
+
+    Unnormalised: the constant factor cancels in the weights."""
     Ri = np.linalg.inv(R)
 
     def lik(z: np.ndarray, X: np.ndarray) -> np.ndarray:
