@@ -164,3 +164,39 @@ def test_float32_plain_kf_with_r_1e_6_stays_pd_but_its_small_variance_is_far_too
     true 7.0e-9), so it stays 'positive definite' while being wrong by > 10×; the UD is within 0.1 %."""
     step, lam = _plain_float32(1e-6, joseph=False)
     assert step is None and lam > 10.0 * _float64_truth(1e-6)[0]
+
+
+# --- the compiled UD kernels: the same filter, float32 and float64 from one source ------------------
+def run_ud_kernels(R_diag, dtype, zs=SYS.zs, F=SYS.F, H=SYS.H, Q=SYS.Q, x0=SYS.x0, P0=SYS.P0):
+    from estimator.reference.ud_kernels import bierman_update_into, thornton_into
+
+    n = len(x0)
+    x = x0.astype(dtype).copy()
+    U, d = (a.astype(dtype) for a in ud_factor(P0))
+    Uq, dq = (a.astype(dtype) for a in ud_factor(Q))
+    F, H, R_diag = F.astype(dtype), H.astype(dtype), R_diag.astype(dtype)
+    f, b, xt = np.zeros(n, dtype), np.zeros(n, dtype), np.zeros(n, dtype)
+    W, dw = np.zeros((n, 2 * n), dtype), np.zeros(2 * n, dtype)
+    xs, Ps = [], []
+    for z in zs.astype(dtype):
+        thornton_into(x, U, d, F, Uq, dq, W, dw, xt)
+        bierman_update_into(x, U, d, z, H, R_diag, f, b)
+        xs.append(x.copy())
+        Ps.append(ud_to_cov(U, d))
+    return np.array(xs), np.array(Ps), U, d
+
+
+def test_compiled_ud_kernels_equal_the_joseph_kf_in_float64():
+    R = np.diag(np.diag(SYS.R))
+    xs, Ps, _, _ = kf_filter(SYS.x0, SYS.P0, SYS.zs, SYS.F, SYS.H, SYS.Q, R)
+    kx, kP, _, _ = run_ud_kernels(np.diag(R), np.float64)
+    assert rel_err(kx, xs) < 1e-9 and rel_err(kP, Ps) < 1e-9
+
+
+@pytest.mark.parametrize("r", [5e-8, 1e-6])
+def test_compiled_ud_kernels_in_float32_keep_p_positive_definite_and_right(r):
+    F, H, Q, R, zs = _stress(r)
+    _, _, U, d = run_ud_kernels(np.diag(R), np.float32, zs, F, H, Q, np.zeros(2), np.eye(2))
+    assert U.dtype == np.float32 and d.dtype == np.float32 and np.all(d > 0.0)
+    lam = np.linalg.eigvalsh(ud_to_cov(U.astype(np.float64), d.astype(np.float64)))
+    assert np.all(np.abs(lam / _float64_truth(r) - 1.0) < 1e-3), (lam, _float64_truth(r))
