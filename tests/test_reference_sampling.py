@@ -146,3 +146,21 @@ def test_ess_resampling_threshold_is_half_n():
     assert not pf_update(X, w, np.zeros(1), flat, rng)[2]
     Xr, wr, resampled = pf_update(X, w, np.zeros(1), peaked, rng)
     assert resampled and np.allclose(wr, 0.01) and np.abs(Xr).max() < 0.5
+
+
+def test_filterpy_enkf_sits_inside_the_same_bound():
+    """An independent EnKF (FilterPy's, seeded through numpy's global state) passes the same bound:
+    the bound measures the method's Monte Carlo error, not a quirk of ours."""
+    from filterpy.kalman import EnsembleKalmanFilter
+
+    N = 1000
+    np.random.seed(12)
+    f = EnsembleKalmanFilter(SYS.x0.copy(), SYS.P0.copy(), 2, 0.1, N,
+                             lambda x: SYS.H @ x, lambda x, dt: SYS.F @ x)
+    f.Q, f.R = SYS.Q, SYS.R
+    zm = []
+    for k, z in enumerate(SYS.zs):
+        f.predict()
+        f.update(z)
+        zm.append((f.x - KF_XS[k]) / np.sqrt(np.diag(KF_PS[k]) / N))
+    assert within_mc_bound(np.array(zm))
