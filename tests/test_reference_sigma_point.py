@@ -334,3 +334,23 @@ def test_float32_srukf_keeps_a_valid_factor_on_the_stress_case(form):
     assert np.all(np.abs(e32 / e64 - 1.0) < 0.01), (e32, e64)
     assert np.abs(x.astype(np.float64) @ [1, 1] - x64 @ [1, 1]) < 3 * np.sqrt(2 * e64[0])
 
+
+
+def test_information_and_srukf_comparisons_reject_common_mistakes():
+    """The 1e-10 comparisons above can fail: an information predict that drops Q, and an SR-UKF given
+    Q and R themselves instead of their Cholesky factors, are both far outside it."""
+    y, Y = info_from_moments(SYS.x0, SYS.P0)
+    xs = []
+    for z in SYS.zs:
+        y, Y = info_predict(y, Y, SYS.F, 1e-9 * np.eye(4))
+        y, Y = info_update(y, Y, z, SYS.H, SYS.R)
+        xs.append(moments_from_info(y, Y)[0])
+    assert rel_err(xs, KF_XS) > 1e-3
+    ps = merwe_points(4)
+    x, L = SYS.x0, np.linalg.cholesky(SYS.P0)
+    Ps = []
+    for z in SYS.zs:
+        x, L = srukf_predict(x, L, _fx, SYS.Q, ps)
+        x, L, _ = srukf_update(x, L, z, _hx, SYS.R, ps)
+        Ps.append(L @ L.T)
+    assert rel_err(Ps, KF_PS) > 1e-3

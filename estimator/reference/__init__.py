@@ -29,7 +29,7 @@ module             functions                                                   r
                    thornton_predict, ud_predict
 ``rts``            rts_smooth, urts_smooth                                     ``rts_smoother``,
                                                                                ``UnscentedKalmanFilter.rts_smoother``
-``fixed_lag``      fixed_lag_smooth (exact x̂ₖ|ₖ₊L)                             the RTS of each window
+``fixed_lag``      fixed_lag_step (online), fixed_lag_smooth (exact x̂ₖ|ₖ₊L)    the RTS of each window
 ``van_loan``       expm_into, van_loan_into (compiled), expm, van_loan          ``scipy.linalg.expm``
 =================  ==========================================================  ======================================
 """

@@ -18,36 +18,58 @@ carrying them in time, so its output differs from x̂ₖ₋L|ₖ (tests/test_ref
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
+
+
+@dataclass
+class LagEntry:
+    """One step in the window: its index, estimate x̂ⱼ (n,), covariance Pⱼ and cross-covariance Σⱼ."""
+    step: int
+    x: np.ndarray
+    P: np.ndarray
+    Sigma: np.ndarray
+
+
+def fixed_lag_step(window: list[LagEntry], k: int, x: np.ndarray, P: np.ndarray, z: np.ndarray, F: np.ndarray,
+                   H: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                   lag: int) -> tuple[list[LagEntry], np.ndarray, np.ndarray, LagEntry | None]:
+    """One online step: step k's measurement z, from the filter posterior (x, P) of step k − 1.
+
+    Returns ``(window, x⁺, P⁺, out)``: the new window (a new list; entries are replaced, not changed),
+    the filter posterior at this step, and the entry that left the window with its L later
+    measurements, x̂ₖ₋L|ₖ (None while the window is filling).
+    """
+    n = x.shape[0]
+    x_prior, P_prior = F @ x, F @ P @ F.T + Q
+    entries = [LagEntry(e.step, e.x, e.P, e.Sigma @ F.T) for e in window]
+    entries.append(LagEntry(k, x_prior, P_prior, P_prior))
+    y = z - H @ x_prior
+    S = H @ P_prior @ H.T + R
+    K = np.linalg.solve(S.T, (P_prior @ H.T).T).T
+    I_KH_T = (np.eye(n, dtype=P.dtype) - K @ H).T
+    new = []
+    for e in entries:
+        G = np.linalg.solve(S.T, (e.Sigma @ H.T).T).T
+        new.append(LagEntry(e.step, e.x + G @ y, e.P - G @ S @ G.T, e.Sigma @ I_KH_T))
+    x_post, P_post = new[-1].x, new[-1].P
+    out = new.pop(0) if len(new) > lag else None
+    return new, x_post, P_post, out
 
 
 def fixed_lag_smooth(x0: np.ndarray, P0: np.ndarray, zs: np.ndarray, F: np.ndarray, H: np.ndarray,
                      Q: np.ndarray, R: np.ndarray, lag: int) -> tuple[np.ndarray, np.ndarray]:
-    """Run over ``zs`` (T, m); returns ``(xs, Ps)`` with xs[k] = x̂ₖ|min(k+L, T−1)."""
+    """Run :func:`fixed_lag_step` over ``zs`` (T, m); returns ``(xs, Ps)`` with xs[k] = x̂ₖ|min(k+L, T−1)."""
     T, n = len(zs), x0.shape[0]
     xs_out = np.empty((T, n), dtype=x0.dtype)
     Ps_out = np.empty((T, n, n), dtype=P0.dtype)
-    win: list[list] = []                      # [step, x̂ⱼ, Pⱼ, Σⱼ], oldest first
+    window: list[LagEntry] = []
     x, P = x0, P0
-    I = np.eye(n, dtype=P0.dtype)
     for k in range(T):
-        x, P = F @ x, F @ P @ F.T + Q
-        for e in win:
-            e[3] = e[3] @ F.T
-        win.append([k, x, P, P])
-        y = zs[k] - H @ x
-        S = H @ P @ H.T + R
-        K = np.linalg.solve(S.T, (P @ H.T).T).T
-        I_KH_T = (I - K @ H).T
-        for e in win:
-            G = np.linalg.solve(S.T, (e[3] @ H.T).T).T
-            e[1] = e[1] + G @ y
-            e[2] = e[2] - G @ S @ G.T
-            e[3] = e[3] @ I_KH_T
-        x, P = win[-1][1], win[-1][2]
-        if len(win) > lag:
-            j, xj, Pj, _ = win.pop(0)
-            xs_out[j], Ps_out[j] = xj, Pj
-    for j, xj, Pj, _ in win:
-        xs_out[j], Ps_out[j] = xj, Pj
+        window, x, P, out = fixed_lag_step(window, k, x, P, zs[k], F, H, Q, R, lag)
+        if out is not None:
+            xs_out[out.step], Ps_out[out.step] = out.x, out.P
+    for e in window:
+        xs_out[e.step], Ps_out[e.step] = e.x, e.P
     return xs_out, Ps_out
