@@ -200,3 +200,18 @@ def test_compiled_ud_kernels_in_float32_keep_p_positive_definite_and_right(r):
     assert U.dtype == np.float32 and d.dtype == np.float32 and np.all(d > 0.0)
     lam = np.linalg.eigvalsh(ud_to_cov(U.astype(np.float64), d.astype(np.float64)))
     assert np.all(np.abs(lam / _float64_truth(r) - 1.0) < 1e-3), (lam, _float64_truth(r))
+
+
+def test_hinf_equals_its_information_form_riccati():
+    """Independent of FilterPy: P L = (P⁻¹ − θ S̄ + Hᵀ R⁻¹ H)⁻¹, so K = (·)⁻¹ Hᵀ R⁻¹ and
+    Pₖ₊₁ = F (·)⁻¹ Fᵀ + Q. (The chapter's gain, P Hᵀ (H P Hᵀ + R − γ⁻² Lᵀ L P)⁻¹, adds an n × n term
+    to an m × m one: it is not defined unless m = n.)"""
+    S_bar, theta = np.diag([1.0, 1.0, 0.2, 0.2]), 0.08
+    x, P = SYS.x0, SYS.P0
+    Ri = np.linalg.inv(SYS.R)
+    for z in SYS.zs:
+        x_next, P_next, K = hinf_step(x, P, z, SYS.F, SYS.H, SYS.Q, SYS.R, S_bar, theta)
+        M = np.linalg.inv(np.linalg.inv(P) - theta * S_bar + SYS.H.T @ Ri @ SYS.H)
+        assert rel_err(K, M @ SYS.H.T @ Ri) < 1e-9
+        assert rel_err(P_next, SYS.F @ M @ SYS.F.T + SYS.Q) < 1e-9
+        x, P = x_next, P_next
