@@ -120,3 +120,6 @@ def test_filterpy_fixed_lag_smoother_is_not_the_fixed_lag_estimate():
     T = len(SYS.zs)
     body = slice(lag, T - lag)                       # FilterPy's first and last L are filter output
     assert rel_err(fp_s[body, :, 0], ours[body]) > 1e-3
+    # nor is it our lag − 1 (FilterPy's N counts the step's own measurement)
+    ours_m1, _ = fixed_lag_smooth(SYS.x0, SYS.P0, SYS.zs, SYS.F, SYS.H, SYS.Q, SYS.R, lag - 1)
+    assert rel_err(fp_s[body, :, 0], ours_m1[body]) > 1e-3

@@ -11,9 +11,11 @@ error (Σₖ = P⁻ₖ). Measurement zₖ, with y = zₖ − H x⁻ₖ, S = H P�
 measurements: that is the lagged output x̂ₖ₋L|ₖ. With L ≥ T − 1 the window is the whole run and
 the result is the RTS smoother's.
 
-FilterPy's ``FixedLagSmoother`` is not this recursion: it starts the lagged gains from the posterior
-P instead of Σ, uses (F − K H)ᵀ for (I − K H)ᵀ Fᵀ, and iterates them at a fixed step instead of
-carrying them in time, so its output differs from x̂ₖ₋L|ₖ (tests/test_reference_smoothers.py).
+FilterPy 2.0's ``FixedLagSmoother`` is not this recursion: its first gain is P⁺ Hᵀ S⁻¹ (posterior P)
+instead of K, so even its newest estimate is not the filter's; it uses (F − K H)ᵀ for (I − K H)ᵀ Fᵀ,
+and it iterates the lagged gains at a fixed step instead of carrying Σⱼ in time. Its N-step output
+(N measurements counting the step's own) is neither x̂ₖ₋N|ₖ nor x̂ₖ₋N₊₁|ₖ: on the test system it is
+4–17 % off both (tests/test_reference_smoothers.py).
 """
 
 from __future__ import annotations
