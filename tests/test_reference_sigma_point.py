@@ -354,3 +354,19 @@ def test_information_and_srukf_comparisons_reject_common_mistakes():
         x, L, _ = srukf_update(x, L, z, _hx, SYS.R, ps)
         Ps.append(L @ L.T)
     assert rel_err(Ps, KF_PS) > 1e-3
+
+
+@pytest.mark.parametrize("dtype,tol", [(np.float64, 1e-13), (np.float32, 1e-5)])
+def test_compiled_cholupdate_matches_the_numpy_one(dtype, tol):
+    from estimator.reference.chol_kernels import cholupdate_into
+
+    rng = np.random.default_rng(6)
+    A = rng.normal(size=(6, 6))
+    L = np.linalg.cholesky(A @ A.T + np.eye(6))
+    v = rng.normal(size=6)
+    for sign, w in ((1, 1.0), (-1, 0.2 / (v @ np.linalg.solve(L @ L.T, v)))):
+        Lk, vk = L.astype(dtype), (v * np.sqrt(w)).astype(dtype)
+        assert cholupdate_into(Lk, vk, sign)
+        assert Lk.dtype == dtype and rel_err(Lk, cholupdate(L, v, sign * w)) < tol
+    Lk, vk = L.astype(dtype), (3.0 * v / np.sqrt(v @ np.linalg.solve(L @ L.T, v))).astype(dtype)
+    assert not cholupdate_into(Lk, vk, -1)          # L Lᵀ − 9 v vᵀ/(vᵀ P⁻¹ v) is indefinite

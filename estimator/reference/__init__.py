@@ -1,10 +1,13 @@
 """Linear reference filters and smoothers: the textbook equations as plain, documented functions.
 
 They are the ground truth for the equivalence tests (tests/test_reference_*.py check each against
-FilterPy, scipy or the exact KF) and a user can call them directly. Plain numpy, functions not
-classes, arguments never modified, float32 or float64 following the inputs; only ``van_loan`` is
-compiled (numba, ``cache=True``, no fastmath). Shapes: state (n,), covariance (n, n), measurement
-(m,), points/ensembles/particles as rows (N, n). Each module's docstring states its equations.
+FilterPy, scipy or the exact KF) and a user can call them directly. Plain numpy functions (small
+dataclasses only for a point set and a fixed-lag window) that return new arrays and leave their
+arguments alone, in float32 or float64 following the inputs. ``van_loan``, ``ud_kernels`` and
+``chol_kernels`` are compiled instead (numba, ``cache=True``, no fastmath) and work in place on
+preallocated arrays, for later use inside filter kernels. Shapes: state (n,), covariance (n, n),
+measurement (m,), points, ensembles and particles as rows (N, n). Each module's docstring states
+its equations.
 
 =================  ==========================================================  ======================================
 module             functions                                                   reference for / checked against
@@ -27,6 +30,8 @@ module             functions                                                   r
 ``hinf``           hinf_step (Simon's n×n form, predictor form)                FilterPy ``HInfinityFilter``; KF at θ=0
 ``ud``             ud_factor, ud_to_cov, bierman_scalar, bierman_update,       the Joseph KF; float32 stress case
                    thornton_predict, ud_predict
+``ud_kernels``     bierman_scalar_into, bierman_update_into, thornton_into     ``ud`` (compiled, in place)
+``chol_kernels``   cholupdate_into                                             ``srukf.cholupdate`` (compiled)
 ``rts``            rts_smooth, urts_smooth                                     ``rts_smoother``,
                                                                                ``UnscentedKalmanFilter.rts_smoother``
 ``fixed_lag``      fixed_lag_step (online), fixed_lag_smooth (exact x̂ₖ|ₖ₊L)    the RTS of each window
