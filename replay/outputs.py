@@ -1,5 +1,6 @@
-"""A replay's files: estimate.csv, reference.csv (the ``run`` columns), compare.json, the attitude overlay
-PNG, and for ``--filter all`` the side-by-side table compare.md.
+"""A replay's files: estimate.csv, reference.csv (the ``run`` columns), ekf2.csv (the log's EKF2 on the same
+rows, when the reference is ground truth), compare.json, the attitude overlay PNG, and for ``--filter all``
+the side-by-side table compare.md.
 
 CSV cells are empty where a side has no value (before alignment, a quantity it does not give). compare.json
 is strict JSON (NaN → null).
@@ -20,7 +21,8 @@ from .compare import quat_to_euler_deg
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
               "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps"]
 EST_COLS = TRUTH_COLS + ["sigma_roll_deg", "sigma_pitch_deg", "sigma_yaw_deg", "sigma_pn_m", "sigma_pe_m", "sigma_pd_m"]
-REPLAY_FILES = ("compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog", "params.txt")
+REPLAY_FILES = ("compare.json", "estimate.csv", "reference.csv", "ekf2.csv", "attitude.png", "telemetry.tlog",
+                "params.txt")
 TABLE_FILE = "compare.md"
 
 
@@ -62,6 +64,10 @@ def write_replay(res, out_dir: Path, plot: bool = True) -> None:
     ref_rows = np.column_stack([quat_to_euler_deg(ref["q"]), ref["q"], ref.get("p", _nan(n, 3)),
                                 ref.get("v", _nan(n, 3))])
     write_csv(out_dir / "reference.csv", TRUTH_COLS, res.t_us, ref_rows)
+    if res.ekf2 is not None:            # the onboard estimate beside ours, for report.html's overlay
+        e = res.ekf2
+        write_csv(out_dir / "ekf2.csv", TRUTH_COLS, res.t_us,
+                  np.column_stack([quat_to_euler_deg(e["q"]), e["q"], e.get("p", _nan(n, 3)), e.get("v", _nan(n, 3))]))
     (out_dir / "compare.json").write_text(json.dumps(clean(res.compare), indent=1, allow_nan=False) + "\n")
     write_param_file(out_dir / "params.txt", res.fw_report["telemetry"]["params"])
     if plot:
