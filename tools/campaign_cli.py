@@ -116,7 +116,7 @@ def _print_summary(doc: dict, out: Path) -> None:
               f"pitch {med['pitch']}° yaw {med['yaw']}° horiz {med['horizontal']} m{an}")
     for f in doc["failures"][:10]:
         print(f"  failed: {f['scenario']} {f['filter']} seed {f['seed']} {f['overrides']}: {f['error']}")
-    print(f"  outputs in {out}/ (runs.parquet, campaign.json, campaign.md, {', '.join(doc['figures'])})")
+    print(f"  outputs in {out}/ (runs.parquet, campaign.json, campaign.md, report.html, {', '.join(doc['figures'])})")
 
 
 def cmd_campaign(args) -> int:
@@ -149,6 +149,9 @@ def cmd_campaign(args) -> int:
         print(f"kfsitl: interrupted: {n} of {spec.n_runs()} runs are done in {out}/results/; "
               f"run again with --resume to finish", file=sys.stderr)
         return EXIT_INTERRUPTED
+    from tools.html_report import write_campaign_report
+
+    write_campaign_report(out)          # report.html, from the folder's files alone (as `kfsitl report`)
     if not args.quiet:
         _print_summary(doc, out)
     return 0

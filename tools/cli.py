@@ -24,6 +24,7 @@ from tools.cli_common import (
     prepare_out,
     seed_arg,
 )
+from tools.html_report import add_report_parser, cmd_report
 from tools.replay_cli import add_replay_parser, cmd_replay
 from tools.run_cli import add_run_parser, cmd_run
 
@@ -155,6 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_allan(sub)
     _add_bench(sub)
     add_campaign_parser(sub)      # tools/campaign_cli.py
+    add_report_parser(sub)        # tools/html_report.py
     from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
 
     add_info_commands(sub)
@@ -189,6 +191,8 @@ def _dispatch(args) -> int:
         return cmd_scenarios(args)
     if args.cmd == "campaign":
         return cmd_campaign(args)
+    if args.cmd == "report":
+        return cmd_report(args)
     if args.cmd == "profile":
         from tools.profile import cmd_profile
 

@@ -28,8 +28,10 @@ def read_json(path: Path) -> dict:
     return doc
 
 
-def read_csv(path: Path, text_columns: tuple[str, ...] = ()) -> dict:
-    """``{column: array}``: float64 (NaN for empty) except ``t_us`` (int64) and ``text_columns`` (str)."""
+def read_csv(path: Path, text_columns: tuple[str, ...] = (), required: tuple[str, ...] = ("t_us",)) -> dict:
+    """``{column: array}``: float64 (NaN for empty) except ``t_us`` (int64) and ``text_columns`` (str).
+
+    A file without one of the ``required`` columns (or ``text_columns``) is a ReportInputError."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -40,6 +42,9 @@ def read_csv(path: Path, text_columns: tuple[str, ...] = ()) -> dict:
                                                                          strings_can_be_null=False))
     except (OSError, pa.ArrowInvalid) as e:
         raise ReportInputError(f"cannot read {path}: {str(e).splitlines()[0]}") from None
+    missing = [c for c in (*required, *text_columns) if c not in table.column_names]
+    if missing:
+        raise ReportInputError(f"{path}: no column {missing[0]!r} (columns: {', '.join(table.column_names)})")
     out = {}
     for name in table.column_names:
         col = table.column(name)
@@ -48,7 +53,10 @@ def read_csv(path: Path, text_columns: tuple[str, ...] = ()) -> dict:
         elif name == "t_us":
             out[name] = np.asarray(col.fill_null(0).to_numpy(), np.int64)
         else:
-            out[name] = np.asarray(col.cast(pa.float64()).fill_null(float("nan")).to_numpy(), np.float64)
+            try:
+                out[name] = np.asarray(col.cast(pa.float64()).fill_null(float("nan")).to_numpy(), np.float64)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError):
+                raise ReportInputError(f"{path}: column {name!r} is not numeric") from None
     return out
 
 

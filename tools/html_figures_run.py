@@ -149,7 +149,8 @@ def innovation_figure(kind: str, rows: dict, gate_sigma: float | None):
     fused = rows["fused"] > 0.5
     for k in range(dim):
         ax = axes[k]
-        y, var = rows[f"innov_{k}"], rows[f"innov_var_{k}"]
+        nan = np.full(t.size, np.nan)
+        y, var = rows.get(f"innov_{k}", nan), rows.get(f"innov_var_{k}", nan)
         band = k_sig * np.sqrt(np.maximum(var, 0.0))
         ax.fill_between(t, -band, band, color="C2", alpha=0.2, step="mid",
                         label=f"±{k_sig:g}·√(innovation variance)")

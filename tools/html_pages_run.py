@@ -31,6 +31,7 @@ from tools.html_figures_run import (
 
 INNOVATIONS_FILE = "innovations.csv"
 INNOV_TEXT = ("kind", "reason")
+INNOV_NEEDED = ("t_us", "fused", "test_ratio", "dim")
 LINK_FIELDS = ("sent", "delivered", "dropped", "corrupted", "rejected", "retransmitted", "late")
 
 
@@ -148,7 +149,7 @@ def innovation_figures(d: Path, gates: dict, absent: list) -> list:
         absent.append(f"{INNOVATIONS_FILE} is not in this directory: no innovation or test-ratio figures "
                       f"(runs before the innovation log)")
         return []
-    tab = read_csv(f, INNOV_TEXT)
+    tab = read_csv(f, INNOV_TEXT, required=INNOV_NEEDED)
     out = []
     for kind in dict.fromkeys(tab["kind"].tolist()):
         sel = tab["kind"] == kind

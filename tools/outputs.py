@@ -16,10 +16,12 @@ class OutputPathError(ValueError):
 
 def kfsitl_files() -> tuple[str, ...]:
     """Every file name kfsitl writes into an out dir (run and profile), from the writers' own lists."""
+    from tools.html_report import REPORT_FILE
     from tools.profile import PROFILE_FILES
     from tools.report import RUN_FILES
+    from tools.report_data import DATA_FILES
 
-    return RUN_FILES + PROFILE_FILES
+    return RUN_FILES + DATA_FILES + (REPORT_FILE,) + PROFILE_FILES
 
 
 def clean_out_dir(out_dir: Path, names) -> list[str]:

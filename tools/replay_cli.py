@@ -100,8 +100,12 @@ def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
     except ReplayInputError as e:
         raise UsageError(str(e)) from None
     write_replay(res, out)
+    from tools.html_report import write_replay_report
+
+    page = write_replay_report(out)     # report.html, from the folder's files alone (as `kfsitl report`)
     if not args.quiet:
         _summary(res.compare, out)
+        print(f"         report: {page}")
     return res.compare
 
 

@@ -210,6 +210,11 @@ def cmd_run(args) -> int:
         except ValueError as e:
             raise UsageError(f"--smooth: {e}") from None
     rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=ctrl_c.stopped)
+    from tools.html_report import write_run_report
+    from tools.report_data import write_run_data
+
+    write_run_data(res, out)            # nees.csv, timing.json: what the page draws and report.json lacks
+    write_run_report(out)               # report.html, from the folder's files alone (as `kfsitl report`)
     if not args.quiet:
         print_summary(rep, out)
         note = (rep.get("links", {}).get("zenoh") or {}).get("note")

@@ -1,0 +1,341 @@
+"""report.html in a real browser (issue 16): headless Chromium (Debian's chromium + chromium-driver) via Selenium.
+
+For the page of a run, a replay and a campaign, each written by its own command, the browser finds: no
+console error, no network request other than the page itself and its data: images, every expected figure
+(one <img> each, loaded: naturalWidth > 0), no src= or href= holding an http(s) URL (also checked on the
+HTML source), and every summary number equal to the file it names (report.json, compare.json,
+campaign.json), formatted as the page says it formats them. A screenshot of each page is saved.
+`kfsitl report DIR` on a copy of the run gives the same numbers (and draws innovations.csv when present);
+a bad DIR is one error line and exit 2. Without chromium / chromedriver the browser tests skip and say
+what to install (.ci/run installs them).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import re
+import shutil
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.conftest import kfsitl
+
+ULOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ulog"
+REPLAY_LOG = ULOG / "sitl_6ba1abc7_with_groundtruth.ulg"        # ground truth with EKF2 beside it
+CHROMEDRIVER = "/usr/bin/chromedriver"
+INSTALL = "install Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)"
+RUN_FIGURES = ("attitude", "velocity", "position", "attitude-error", "position-error", "velocity-error", "nis",
+               "timing", "latency")
+
+
+# ---------------------------------------------------------------- the pages, made once per module
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("html-run")
+    r = kfsitl("run", "--duration", "20", "--seed", "1", "--out", str(out), "--mavlink-out", "none", "--quiet")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def replay_dir(tmp_path_factory) -> Path:
+    if not REPLAY_LOG.is_file():
+        pytest.skip(f"shared PX4 log not present: {REPLAY_LOG}")
+    out = tmp_path_factory.mktemp("html-replay")
+    r = kfsitl("replay", str(REPLAY_LOG), "--to", "15", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def campaign_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("html-campaign")
+    r = kfsitl("campaign", "--scenarios", "cruise", "--filters", "eskf,mekf", "--seeds", "1-2", "--duration", "6",
+               "--workers", "1", "--out", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+# ---------------------------------------------------------------- the browser
+@pytest.fixture(scope="module")
+def browser():
+    if not shutil.which("chromium") or not Path(CHROMEDRIVER).is_file():
+        pytest.skip(f"headless Chromium not found (chromium: {shutil.which('chromium')}, {CHROMEDRIVER}): {INSTALL}")
+    webdriver = pytest.importorskip("selenium.webdriver", reason="selenium is not installed: pip install "
+                                                                  "'selenium~=4.51.0'")
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = shutil.which("chromium")
+    for a in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage", "--window-size=1280,2200"):
+        opts.add_argument(a)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})
+    driver = webdriver.Chrome(service=Service(CHROMEDRIVER), options=opts)
+    yield driver
+    driver.quit()
+
+
+# ---------------------------------------------------------------- independent readers of the page and the files
+def fmt(v) -> str:
+    """The page's documented number format (tools/html_cells.py): ints as they are, floats to 6 significant
+    digits, None as n/a, booleans yes / no."""
+    if v is None:
+        return "n/a"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return f"{v:.6g}" if math.isfinite(v) else "n/a"
+    return str(v)
+
+
+def at(doc, path: str):
+    for part in path.split("."):
+        doc = doc[int(part)] if isinstance(doc, list) else doc[part]
+    return doc
+
+
+class _Attrs(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.links, self.imgs, self.tags = [], [], []
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        self.tags.append(tag)
+        self.links += [(tag, k, v or "") for k, v in attrs if k in ("src", "href", "srcset", "action", "data")]
+        if tag == "img":
+            self.imgs.append(a)
+
+
+def check_source(html: str) -> _Attrs:
+    p = _Attrs()
+    p.feed(html)
+    bad = [x for x in p.links if re.match(r"\s*(https?:|//)", x[2], re.I)]
+    assert not bad, bad[:3]
+    assert "script" not in p.tags                      # an offline page of tables and images
+    assert not re.search(r"https?://", html.replace("http://www.w3.org/2000/svg", "")), "a URL in the page text"
+    return p
+
+
+def load(browser, page: Path, shot: Path) -> dict:
+    """Open ``page``, check what the browser saw, save a screenshot; return {figure id: naturalWidth}."""
+    browser.get_log("browser")                                     # drop an earlier page's entries
+    browser.get_log("performance")
+    browser.get(page.resolve().as_uri())
+    browser.execute_script("return document.readyState")
+    imgs = browser.find_elements("tag name", "img")
+    widths = {}
+    for img in imgs:
+        ok = browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", img)
+        src = img.get_attribute("src")
+        assert src.startswith("data:image/png;base64,"), src[:60]
+        widths[img.get_attribute("data-figure")] = ok
+    for el in browser.find_elements("css selector", "[src], [href]"):
+        for attr in ("src", "href"):
+            v = el.get_attribute(attr) or ""
+            assert not re.match(r"\s*https?:", v), (el.tag_name, v)
+    severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
+    assert not severe, severe
+    urls = []
+    for e in browser.get_log("performance"):
+        msg = json.loads(e["message"])["message"]
+        if msg.get("method") == "Network.requestWillBeSent":
+            urls.append(msg["params"]["request"]["url"])
+    assert urls and all(u.startswith(("file:", "data:")) for u in urls), [u[:80] for u in urls]
+    browser.save_screenshot(str(shot))
+    print(f"screenshot: {shot}")
+    assert shot.stat().st_size > 10_000
+    return widths
+
+
+def check_numbers(browser, doc: dict, must: tuple[str, ...]) -> int:
+    """Every [data-path] cell shows the file's value at that path; ``must`` paths are among them."""
+    seen = {}
+    for td in browser.find_elements("css selector", "[data-path]"):
+        path = td.get_attribute("data-path")
+        seen[path] = td.text
+        assert td.text == fmt(at(doc, path)), (path, td.text, at(doc, path))
+    missing = [m for m in must if m not in seen]
+    assert not missing, missing
+    return len(seen)
+
+
+def check_verdicts(browser, table_id: str, value_col: int, lower_col: int, upper_col: int) -> int:
+    """Each row's verdict (last cell) says where its value lies against its bounds (as shown)."""
+    n = 0
+    for tr in browser.find_elements("css selector", f"#{table_id} tr")[1:]:
+        cells = [td.text for td in tr.find_elements("tag name", "td")]
+        v, lo, hi = float(cells[value_col]), float(cells[lower_col]), float(cells[upper_col])
+        want = "inside" if lo <= v <= hi else ("below the bounds" if v < lo else "above the bounds")
+        assert cells[-1] == want, cells
+        n += 1
+    return n
+
+
+def figures_expected(d: Path, base: tuple) -> set:
+    ids = {f"fig-{n}" for n in base}
+    if (d / "nees.csv").is_file():
+        ids.add("fig-nees")
+    if (d / "innovations.csv").is_file():
+        with open(d / "innovations.csv") as f:
+            ids |= {f"fig-innov-{r['kind']}" for r in csv.DictReader(f)}
+    return ids
+
+
+# ---------------------------------------------------------------- run
+def test_run_page_in_a_browser(browser, run_dir, tmp_path):
+    page = run_dir / "report.html"
+    rep = json.loads((run_dir / "report.json").read_text())
+    src = check_source(page.read_text())
+    assert (run_dir / "nees.csv").is_file() and (run_dir / "timing.json").is_file()     # an ESKF run writes both
+    want = figures_expected(run_dir, RUN_FIGURES)
+    assert len(want) >= 6
+    widths = load(browser, page, tmp_path / "run.png")
+    assert set(widths) == want and len(src.imgs) == len(want), (sorted(widths), sorted(want))
+    assert all(w and w > 0 for w in widths.values()), widths
+    n = check_numbers(browser, rep, ("attitude_rmse_deg.roll", "attitude_rmse_deg.pitch", "attitude_rmse_deg.yaw",
+                                     "position_rmse_m.horizontal", "velocity_rmse_mps.north", "realtime_factor",
+                                     "nees.9dof.mean", "nis.gnss_pos.mean", "nis.mag.upper",
+                                     "health.transitions.0.t_us", "timing_us.estimator.p99",
+                                     "links.can_bus.bus.load_percent"))
+    assert n > 60
+    assert check_verdicts(browser, "summary-nis", 1, 2, 3) == len(rep["nis"])
+    assert check_verdicts(browser, "summary-nees", 1, 4, 5) == len(rep["nees"])
+    # the NEES bounds the page computes are the χ² quantiles of the mean over the epochs
+    from scipy.stats import chi2
+
+    row = browser.find_elements("css selector", "#summary-nees tr")[1]
+    cells = [td.text for td in row.find_elements("tag name", "td")]
+    dof, ep = rep["nees"][cells[0]]["dof"], rep["nees"][cells[0]]["epochs"]
+    assert cells[4] == fmt(float(chi2.ppf(0.025, dof * ep) / ep)) and cells[5] == fmt(float(chi2.ppf(0.975, dof * ep) / ep))
+
+
+def write_innovations_fixture(d: Path, rep: dict, seed: int = 7) -> int:
+    """TEST FIXTURE, not the firmware's log: an innovations.csv in the innovation log's contract (header, kinds,
+    fused/reason, per-axis cells empty beyond dim) with one row per fusion attempt of report.json's counts,
+    spread over the run after alignment. Innovations are N(0, var); test ratio = NIS / 5² (gate 5σ)."""
+    from estimator.core.status import MEAS_DIM
+
+    rng = np.random.default_rng(seed)
+    rows = []
+    t0, t1 = 1_000_000, int(rep["duration_s"] * 1e6)
+    for kind, rec in rep["fusion"].items():
+        n_f, n_r = int(rec["fused"]), int(rec["rejected"]) + int(rec.get("nonfinite", 0))
+        dim = MEAS_DIM[kind]
+        var = {"gnss_pos": 1.0, "gnss_vel": 0.01, "baro": 0.04, "mag": 2.5e-5}.get(kind, 1e-2)
+        fused = np.r_[np.ones(n_f, bool), np.zeros(n_r, bool)]
+        rng.shuffle(fused)
+        for t, ok in zip(np.linspace(t0, t1, fused.size).astype(np.int64), fused, strict=True):
+            y = rng.normal(0.0, math.sqrt(var), dim) * (1.0 if ok else 8.0)
+            nis = float(np.sum(y * y) / var)
+            cells = [f"{v:.6g}" for v in y] + [""] * (3 - dim) + [f"{var:.6g}"] * dim + [""] * (3 - dim)
+            rows.append([str(int(t)), kind, "1" if ok else "0", "" if ok else "gate", f"{nis / 25.0:.6g}",
+                         f"{nis:.6g}", str(dim), *cells])
+    rows.sort(key=lambda r: int(r[0]))
+    head = "t_us,kind,fused,reason,test_ratio,nis,dim,innov_0,innov_1,innov_2,innov_var_0,innov_var_1,innov_var_2"
+    (d / "innovations.csv").write_text(head + "\n" + "\n".join(",".join(r) for r in rows) + "\n")
+    return len(rows)
+
+
+def test_kfsitl_report_on_a_copied_run_gives_the_same_numbers(browser, run_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(run_dir, copy)
+    (copy / "report.html").unlink()
+    rep = json.loads((copy / "report.json").read_text())
+    if not (run_dir / "innovations.csv").is_file():         # before the innovation log: the contract's fixture
+        n = write_innovations_fixture(copy, rep)
+        assert n == sum(v["fused"] + v["rejected"] + v.get("nonfinite", 0) for v in rep["fusion"].values())
+    r = kfsitl("report", str(copy))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"kfsitl report: run page {copy / 'report.html'}")
+    cells = {}
+    for d, name in ((run_dir, "orig"), (copy, "copy")):
+        load(browser, d / "report.html", tmp_path / f"{name}.png")
+        cells[name] = {td.get_attribute("data-path"): td.text for td in browser.find_elements("css selector",
+                                                                                             "[data-path]")}
+    assert cells["orig"] == cells["copy"] and len(cells["copy"]) > 60
+    want = figures_expected(copy, RUN_FIGURES)
+    assert {f"fig-innov-{k}" for k in rep["fusion"]} <= want
+    widths = load(browser, copy / "report.html", tmp_path / "copy-innov.png")
+    assert set(widths) == want and all(w > 0 for w in widths.values())
+    assert "innovations.csv is not in this directory" not in (copy / "report.html").read_text()
+
+
+# ---------------------------------------------------------------- replay
+def test_replay_page_in_a_browser_overlays_ekf2(browser, replay_dir, tmp_path):
+    page = replay_dir / "report.html"
+    c = json.loads((replay_dir / "compare.json").read_text())
+    assert c["reference"] == "groundtruth" and (replay_dir / "ekf2.csv").is_file()
+    check_source(page.read_text())
+    base = ("attitude", "velocity", "position", "attitude-error", "position-error", "velocity-error", "nis",
+            "innovation-rms")
+    want = figures_expected(replay_dir, base)
+    widths = load(browser, page, tmp_path / "replay.png")
+    assert set(widths) == want and all(w > 0 for w in widths.values()), (sorted(widths), sorted(want))
+    check_numbers(browser, c, ("roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg", "samples",
+                               "ekf2_vs_reference.roll_rms_deg", "ekf2_vs_reference.yaw_rms_deg",
+                               "sensors.gnss_vel.nis_mean", "speed.x_log_time"))
+    assert check_verdicts(browser, "summary-nis", 1, 2, 3) == len(c["sensors"])
+    # the EKF2 overlay is the log's own estimate: its file holds finite attitude on most scored rows
+    e = np.genfromtxt(replay_dir / "ekf2.csv", delimiter=",", names=True)
+    assert np.isfinite(e["roll_deg"]).mean() > 0.9
+
+
+# ---------------------------------------------------------------- campaign
+def test_campaign_page_in_a_browser(browser, campaign_dir, tmp_path):
+    page = campaign_dir / "report.html"
+    doc = json.loads((campaign_dir / "campaign.json").read_text())
+    assert doc["ok"] == 4
+    check_source(page.read_text())
+    want = {f"fig-{n}" for n in ("anees-cruise", "envelope-cruise", "rmse-box", "anees-groups", "nis-groups", "cost",
+                                 "rmse-seeds")}
+    widths = load(browser, page, tmp_path / "campaign.png")
+    assert set(widths) == want and all(w > 0 for w in widths.values()), sorted(widths)
+    must = tuple(f"groups.{i}.rmse.{m}.median" for i in range(len(doc["groups"])) for m in ("roll", "horizontal"))
+    check_numbers(browser, doc, must + ("runs", "ok", "groups.0.anees.9dof.value", "groups.0.nis.mag.mean"))
+    assert check_verdicts(browser, "summary-anees", 5, 6, 7) == sum(len(g["anees"]) for g in doc["groups"])
+    r = kfsitl("report", str(campaign_dir), "--quiet")
+    assert r.returncode == 0 and r.stdout == "", r.stderr
+
+
+# ---------------------------------------------------------------- bad DIR
+def _one_error(r) -> str:
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("kfsitl: error: report: ") or lines[0].startswith("kfsitl: error: "), \
+        r.stderr
+    assert "Traceback" not in r.stderr
+    return lines[0]
+
+
+def test_bad_dir_is_one_error_line_and_exit_2(tmp_path):
+    assert "no such directory" in _one_error(kfsitl("report", str(tmp_path / "nowhere")))
+    (tmp_path / "f").write_text("x")
+    assert "not a directory" in _one_error(kfsitl("report", str(tmp_path / "f")))
+    assert "not a kfsitl run, replay or campaign directory" in _one_error(kfsitl("report", str(tmp_path)))
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "report.json").write_text("{not json")
+    assert "has no estimate.csv, truth.csv" in _one_error(kfsitl("report", str(d)))
+    for name in ("estimate.csv", "truth.csv"):
+        (d / name).write_text("t_us,roll_deg\n0,1\n")
+    assert "is not valid JSON" in _one_error(kfsitl("report", str(d)))
+    (d / "report.json").write_text("[1, 2]")
+    assert "expected a JSON object" in _one_error(kfsitl("report", str(d)))
+
+
+def test_unreadable_csv_is_one_error_line(run_dir, tmp_path):
+    d = tmp_path / "run"
+    shutil.copytree(run_dir, d)
+    (d / "truth.csv").write_text("roll_deg\n1\n")
+    assert "truth.csv: no column 't_us'" in _one_error(kfsitl("report", str(d)))
+    shutil.copy(run_dir / "truth.csv", d / "truth.csv")
+    (d / "innovations.csv").write_text("t_us,kind\n1,baro\n")
+    assert "innovations.csv: no column 'fused'" in _one_error(kfsitl("report", str(d)))
