@@ -52,3 +52,12 @@ def thin(n: int) -> slice:
 
 def finite_any(*arrays) -> bool:
     return any(a is not None and np.isfinite(np.asarray(a, float)).any() for a in arrays)
+
+
+def fixed_margins(fig, left_in: float = 0.9, right_in: float = 0.2, bottom_in: float = 0.55, top_in: float = 0.45,
+                  hspace: float = 0.25) -> None:
+    """Margins in inches for a figure of stacked time-series panels: tight_layout's cost (an extra draw of
+    every tick label) without its benefit when the labels are short numbers."""
+    w, h = fig.get_size_inches()
+    fig.subplots_adjust(left=left_in / w, right=1 - right_in / w, bottom=bottom_in / h, top=1 - top_in / h,
+                        hspace=hspace)

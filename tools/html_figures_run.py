@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from tools.html_data import columns
-from tools.html_figures import finite_any, page_figure, plt, thin
+from tools.html_figures import finite_any, fixed_margins, page_figure, plt, thin
 
 EULER = ("roll_deg", "pitch_deg", "yaw_deg")
 POS = ("pn_m", "pe_m", "pd_m")
@@ -47,7 +47,7 @@ def against_reference(name: str, title: str, cols: tuple, series: list) -> objec
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
+    fixed_margins(fig)
     return page_figure(name, title, fig)
 
 
@@ -79,7 +79,7 @@ def error_band(name: str, title: str, cols: tuple, sig_cols: tuple | None, est: 
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)
     axes[-1].set_xlabel("time (s)")
-    fig.tight_layout()
+    fixed_margins(fig)
     return page_figure(name, title, fig)
 
 
@@ -110,7 +110,7 @@ def nees_figure(nees: dict, summary: dict):
         ax.legend(loc="upper right", fontsize=7)
     axes[-1, 0].set_xlabel("horizon time (s)")
     fig.suptitle("NEES against time with the χ² band", fontsize=10)
-    fig.tight_layout()
+    fixed_margins(fig)
     return page_figure("nees", "NEES against time", fig)
 
 
@@ -171,7 +171,7 @@ def innovation_figure(kind: str, rows: dict, gate_sigma: float | None):
     n_rej = int((~fused).sum())
     title = f"{kind}: innovations and test ratios ({len(t)} attempts, {n_rej} rejected)"
     fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
+    fixed_margins(fig)
     return page_figure(f"innov-{kind}", title, fig)
 
 
@@ -194,7 +194,7 @@ def timing_figure(timing: dict, task_budgets_us: dict):
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.suptitle("Timing histogram per task (dotted: budget)", fontsize=10)
-    fig.tight_layout()
+    fixed_margins(fig)
     return page_figure("timing", "Timing histogram per task", fig)
 
 
