@@ -27,7 +27,7 @@ from tests.conftest import kfsitl
 
 ULOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ulog"
 REPLAY_LOG = ULOG / "sitl_6ba1abc7_with_groundtruth.ulg"        # ground truth with EKF2 beside it
-CHROMEDRIVER = "/usr/bin/chromedriver"
+CHROMEDRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 INSTALL = "install Debian's chromium and chromium-driver (apt-get install -y chromium chromium-driver)"
 RUN_FIGURES = ("attitude", "velocity", "position", "attitude-error", "position-error", "velocity-error", "nis",
                "timing", "latency")
@@ -214,7 +214,8 @@ def test_run_page_in_a_browser(browser, run_dir, tmp_path):
     row = browser.find_elements("css selector", "#summary-nees tr")[1]
     cells = [td.text for td in row.find_elements("tag name", "td")]
     dof, ep = rep["nees"][cells[0]]["dof"], rep["nees"][cells[0]]["epochs"]
-    assert cells[4] == fmt(float(chi2.ppf(0.025, dof * ep) / ep)) and cells[5] == fmt(float(chi2.ppf(0.975, dof * ep) / ep))
+    assert cells[4] == fmt(float(chi2.ppf(0.025, dof * ep) / ep))
+    assert cells[5] == fmt(float(chi2.ppf(0.975, dof * ep) / ep))
 
 
 def write_innovations_fixture(d: Path, rep: dict, seed: int = 7) -> int:
@@ -309,8 +310,7 @@ def test_campaign_page_in_a_browser(browser, campaign_dir, tmp_path):
 def _one_error(r) -> str:
     assert r.returncode == 2, (r.stdout, r.stderr)
     lines = r.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("kfsitl: error: report: ") or lines[0].startswith("kfsitl: error: "), \
-        r.stderr
+    assert len(lines) == 1 and lines[0].startswith("kfsitl: error: "), r.stderr
     assert "Traceback" not in r.stderr
     return lines[0]
 

@@ -99,15 +99,15 @@ def budget_table(rep: dict, timing: dict | None) -> Table:
     """Task p99 against its budget (report.json), latency-stage and frame-load p99 against timing.json's."""
     rows = []
     for name, t in (rep.get("timing_us") or {}).items():
-        b = t.get("budget_us")
-        rows.append([text(f"task {name} (µs)"), num(rep, f"timing_us.{name}.p99"), num(rep, f"timing_us.{name}.budget_us"),
-                     num(rep, f"timing_us.{name}.overruns"), _kept(t.get("p99"), b)])
+        rows.append([text(f"task {name} (µs)"), num(rep, f"timing_us.{name}.p99"),
+                     num(rep, f"timing_us.{name}.budget_us"), num(rep, f"timing_us.{name}.overruns"),
+                     _kept(t.get("p99"), t.get("budget_us"))])
     budgets = (timing or {}).get("budgets") or {}
     for stage, b in (budgets.get("latency_ms") or {}).items():
         p99 = lookup(rep, f"latency_ms.{stage}.p99")
-        rows.append([text(f"latency {stage} (ms)"), num(rep, f"latency_ms.{stage}.p99"), derived(b, "timing.json budget"),
-                     text(""), _kept(None if p99 is None or not isinstance(p99, float | int) else p99, b,
-                                     missing="no samples")])
+        rows.append([text(f"latency {stage} (ms)"), num(rep, f"latency_ms.{stage}.p99"),
+                     derived(b, "timing.json budget"), text(""),
+                     _kept(p99 if isinstance(p99, float | int) else None, b, missing="no samples")])
     fb = (budgets.get("frame") or {}).get("load_p99_pct")
     if fb is not None:
         rows.append([text("frame load (%)"), num(rep, "frame.load_pct.p99"), derived(fb, "timing.json budget"),
@@ -172,9 +172,10 @@ def run_context(d: Path) -> dict:
     absent: list[str] = []
     timing = read_json(d / "timing.json") if (d / "timing.json").is_file() else None
     ref = "truth"
-    figs = [against_reference("attitude", "Attitude against truth", EULER, [("estimate", est, "C0"), (ref, truth, "k")]),
-            against_reference("velocity", "Velocity against truth", VEL, [("estimate", est, "C0"), (ref, truth, "k")]),
-            against_reference("position", "Position against truth", POS, [("estimate", est, "C0"), (ref, truth, "k")]),
+    series = [("estimate", est, "C0"), (ref, truth, "k")]
+    figs = [against_reference("attitude", "Attitude against truth", EULER, series),
+            against_reference("velocity", "Velocity against truth", VEL, series),
+            against_reference("position", "Position against truth", POS, series),
             error_band("attitude-error", "Attitude error with ±3σ", EULER, SIG_EULER, est, truth, ref),
             error_band("position-error", "Position error with ±3σ", POS, SIG_POS, est, truth, ref),
             error_band("velocity-error", "Velocity error (no σ logged for velocity)", VEL, None, est, truth, ref)]
@@ -195,7 +196,8 @@ def run_context(d: Path) -> dict:
     summary = [run_overview(rep), rmse_table(rep), nees_table(rep), nis_table(rep), health_table(rep),
                budget_table(rep, timing)]
     return {"kind": "run", "source": "report.json",
-            "title": f"kfsitl run: {rep.get('scenario')}, {rep.get('filter')} ({rep.get('dtype')}), seed {rep.get('seed')}",
+            "title": f"kfsitl run: {rep.get('scenario')}, {rep.get('filter')} ({rep.get('dtype')}), "
+                     f"seed {rep.get('seed')}",
             "summary": summary, "warnings": rep.get("warnings") or [], "figures": [f for f in figs if f is not None],
             "stats": link_tables(rep), "absent": absent}
 
@@ -238,7 +240,8 @@ def replay_context(d: Path) -> dict:
     name = str(c.get("reference"))
     absent: list[str] = []
     if ekf2 is None and name != "ekf2":
-        absent.append("ekf2.csv is not in this directory: the log has no EKF2 beside a ground truth, so no EKF2 overlay")
+        absent.append("ekf2.csv is not in this directory: the log has no EKF2 beside a ground truth, so no "
+                      "EKF2 overlay")
     series = [("estimate", est, "C0"), (name, ref, "k")] + ([("EKF2", ekf2, "C3")] if ekf2 is not None else [])
     figs = [against_reference("attitude", f"Attitude against {name}", EULER, series),
             against_reference("velocity", f"Velocity against {name}", VEL, series),

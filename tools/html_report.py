@@ -23,7 +23,8 @@ from tools.html_data import ReportInputError
 REPORT_FILE = "report.html"
 TEMPLATE = "report.html.j2"
 KIND_FILES = (("campaign", "campaign.json"), ("run", "report.json"), ("replay", "compare.json"))
-NEEDED = {"run": ("report.json", "estimate.csv", "truth.csv"), "replay": ("compare.json", "estimate.csv", "reference.csv"),
+NEEDED = {"run": ("report.json", "estimate.csv", "truth.csv"),
+          "replay": ("compare.json", "estimate.csv", "reference.csv"),
           "campaign": ("campaign.json", "runs.parquet")}
 
 
