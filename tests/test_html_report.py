@@ -315,27 +315,43 @@ def _one_error(r) -> str:
     return lines[0]
 
 
-def test_bad_dir_is_one_error_line_and_exit_2(tmp_path):
-    assert "no such directory" in _one_error(kfsitl("report", str(tmp_path / "nowhere")))
+def _report_in_process(capsys, d: Path) -> str:
+    """``kfsitl report D`` through the CLI's main (as the command line, without a new interpreter each time)."""
+    from types import SimpleNamespace
+
+    from tools.cli import main
+
+    rc = main(["report", str(d)])
+    out = capsys.readouterr()
+    return _one_error(SimpleNamespace(returncode=rc, stdout=out.out, stderr=out.err))
+
+
+def test_bad_dir_is_one_error_line_and_exit_2(tmp_path, capsys):
+    assert "no such directory" in _one_error(kfsitl("report", str(tmp_path / "nowhere")))     # the real command
     (tmp_path / "f").write_text("x")
-    assert "not a directory" in _one_error(kfsitl("report", str(tmp_path / "f")))
-    assert "not a kfsitl run, replay or campaign directory" in _one_error(kfsitl("report", str(tmp_path)))
+    assert "not a directory" in _report_in_process(capsys, tmp_path / "f")
+    assert "not a kfsitl run, replay or campaign directory" in _report_in_process(capsys, tmp_path)
     d = tmp_path / "run"
     d.mkdir()
     (d / "report.json").write_text("{not json")
-    assert "has no estimate.csv, truth.csv" in _one_error(kfsitl("report", str(d)))
+    assert "has no estimate.csv, truth.csv" in _report_in_process(capsys, d)
     for name in ("estimate.csv", "truth.csv"):
         (d / name).write_text("t_us,roll_deg\n0,1\n")
-    assert "is not valid JSON" in _one_error(kfsitl("report", str(d)))
+    assert "is not valid JSON" in _report_in_process(capsys, d)
     (d / "report.json").write_text("[1, 2]")
-    assert "expected a JSON object" in _one_error(kfsitl("report", str(d)))
+    assert "expected a JSON object" in _report_in_process(capsys, d)
+    (tmp_path / "c").mkdir()
+    (tmp_path / "c" / "campaign.json").write_text("{}")
+    assert "has no runs.parquet" in _report_in_process(capsys, tmp_path / "c")
 
 
-def test_unreadable_csv_is_one_error_line(run_dir, tmp_path):
+def test_unreadable_csv_is_one_error_line(run_dir, tmp_path, capsys):
     d = tmp_path / "run"
     shutil.copytree(run_dir, d)
     (d / "truth.csv").write_text("roll_deg\n1\n")
-    assert "truth.csv: no column 't_us'" in _one_error(kfsitl("report", str(d)))
+    assert "truth.csv: no column 't_us'" in _report_in_process(capsys, d)
     shutil.copy(run_dir / "truth.csv", d / "truth.csv")
     (d / "innovations.csv").write_text("t_us,kind\n1,baro\n")
-    assert "innovations.csv: no column 'fused'" in _one_error(kfsitl("report", str(d)))
+    assert "innovations.csv: no column 'fused'" in _report_in_process(capsys, d)
+    (d / "innovations.csv").write_text("t_us,kind,reason,fused,test_ratio,dim\n1,baro,,yes,0.1,1\n")
+    assert "column 'fused' is not numeric" in _report_in_process(capsys, d)

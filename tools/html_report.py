@@ -119,8 +119,8 @@ def cmd_report(args) -> int:
         kind, path = report_dir(Path(args.dir))
     except ReportInputError as e:
         raise UsageError(str(e)) from None
-    except PermissionError as e:
-        raise UsageError(f"report: cannot write in {args.dir!r}: {e.strerror or e}") from None
+    except OSError as e:                # writing the page (a read-only folder, a full disk)
+        raise UsageError(f"report: cannot write {str(Path(args.dir) / REPORT_FILE)!r}: {e.strerror or e}") from None
     if not args.quiet:
         print(f"kfsitl report: {kind} page {path} ({path.stat().st_size // 1024} kB, "
               f"{time.process_time() - t0:.1f} CPU s)")
