@@ -1,10 +1,10 @@
 """The ``kfsitl`` command line: the parser and the dispatch to each subcommand.
 
 The subcommands live in their own modules below this one (``run``: tools/run_cli.py; ``profile``:
-tools/profile.py; ``allan``: tools/allan_cli.py; ``bench``: tools/bench*.py; the info commands:
-tools/info_cli.py); none of them imports tools/cli.py. Bad user input (unknown scenario or filter,
-bad flag values, unwritable out dir, bad TOML) ends with exit code 2 and one clear
-``kfsitl: error: ...`` line on stderr, never a traceback (tools/cli_common.py).
+tools/profile.py; ``report``: tools/report_cli.py; ``allan``: tools/allan_cli.py; ``bench``:
+tools/bench*.py; the info commands: tools/info_cli.py); none of them imports tools/cli.py. Bad user
+input (unknown scenario or filter, bad flag values, unwritable out dir, bad TOML) ends with exit code 2
+and one clear ``kfsitl: error: ...`` line on stderr, never a traceback (tools/cli_common.py).
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from tools.cli_common import (
     prepare_out,
     seed_arg,
 )
-from tools.html_report import add_report_parser, cmd_report
 from tools.replay_cli import add_replay_parser, cmd_replay
+from tools.report_cli import add_report_parser, cmd_report
 from tools.run_cli import add_run_parser, cmd_run
 
 
@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_allan(sub)
     _add_bench(sub)
     add_campaign_parser(sub)      # tools/campaign_cli.py
-    add_report_parser(sub)        # tools/html_report.py
+    add_report_parser(sub)        # tools/report_cli.py
     from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
 
     add_info_commands(sub)

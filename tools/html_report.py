@@ -15,7 +15,6 @@ Which files make which kind (the first that matches):
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 from tools.html_data import ReportInputError
@@ -108,28 +107,3 @@ def report_dir(out_dir: Path) -> tuple[str, Path]:
     """(kind, path of the report.html written) for a run, replay or campaign directory."""
     kind = kind_of(out_dir)
     return kind, WRITERS[kind](Path(out_dir))
-
-
-def cmd_report(args) -> int:
-    """``kfsitl report DIR``: regenerate DIR/report.html; bad DIR → UsageError (exit 2)."""
-    from tools.cli_common import UsageError
-
-    t0 = time.process_time()
-    try:
-        kind, path = report_dir(Path(args.dir))
-    except ReportInputError as e:
-        raise UsageError(str(e)) from None
-    except OSError as e:                # writing the page (a read-only folder, a full disk)
-        raise UsageError(f"report: cannot write {str(Path(args.dir) / REPORT_FILE)!r}: {e.strerror or e}") from None
-    if not args.quiet:
-        print(f"kfsitl report: {kind} page {path} ({path.stat().st_size // 1024} kB, "
-              f"{time.process_time() - t0:.1f} CPU s)")
-    return 0
-
-
-def add_report_parser(sub) -> None:
-    r = sub.add_parser("report", help="regenerate report.html of a run, replay or campaign directory",
-                       description="Write DIR/report.html again from the files of a run, replay or campaign "
-                                   "directory alone (no re-run): a single offline page with its figures embedded.")
-    r.add_argument("dir", metavar="DIR", help="the output directory of kfsitl run, replay or campaign")
-    r.add_argument("--quiet", action="store_true", help="print nothing but errors")
