@@ -258,10 +258,9 @@ def replay_context(d: Path) -> dict:
     figs.append(innovation_rms_figure(c.get("sensors") or {}))
     gates = lookup(c, "inputs.params.gates_sigma.value")
     figs += innovation_figures(d, gates if isinstance(gates, dict) else {}, absent)
-    for f in figs[3:6]:
+    for f, what in zip(figs[3:6], ("attitude", "position", "velocity"), strict=True):
         if f is None:
-            absent.append("an error figure is missing: the reference has no such quantity on the scored rows")
-            break
+            absent.append(f"no {what} error figure: the reference ({name}) has no {what} on the replay's rows")
     return {"kind": "replay", "source": "compare.json",
             "title": f"kfsitl replay: {c.get('log')}, {c.get('filter')} ({c.get('dtype')}) against {name}",
             "summary": replay_tables(c), "warnings": [], "figures": [f for f in figs if f is not None],
