@@ -129,18 +129,18 @@ def load(browser, page: Path, shot: Path) -> dict:
     browser.get_log("browser")                                     # drop an earlier page's entries
     browser.get_log("performance")
     browser.get(page.resolve().as_uri())
-    browser.execute_script("return document.readyState")
-    imgs = browser.find_elements("tag name", "img")
+    assert browser.execute_script("return document.readyState") == "complete"
+    # one script call per question (not one WebDriver round trip per element)
+    imgs = browser.execute_script("return Array.from(document.images).map(i => [i.dataset.figure, "
+                                  "i.complete ? i.naturalWidth : 0, i.src.slice(0, 40)])")
     widths = {}
-    for img in imgs:
-        ok = browser.execute_script("return arguments[0].complete && arguments[0].naturalWidth", img)
-        src = img.get_attribute("src")
-        assert src.startswith("data:image/png;base64,"), src[:60]
-        widths[img.get_attribute("data-figure")] = ok
-    for el in browser.find_elements("css selector", "[src], [href]"):
-        for attr in ("src", "href"):
-            v = el.get_attribute(attr) or ""
-            assert not re.match(r"\s*https?:", v), (el.tag_name, v)
+    for fig_id, width, src in imgs:
+        assert src.startswith("data:image/png;base64,"), src
+        widths[fig_id] = width
+    refs = browser.execute_script("return Array.from(document.querySelectorAll('[src], [href]')).map(e => "
+                                  "[e.tagName, e.getAttribute('src') || '', e.getAttribute('href') || ''])")
+    for tag, src, href in refs:
+        assert not re.match(r"\s*(https?:|//)", src) and not re.match(r"\s*(https?:|//)", href), (tag, src, href)
     severe = [e for e in browser.get_log("browser") if e["level"] == "SEVERE"]
     assert not severe, severe
     urls = []
@@ -155,13 +155,27 @@ def load(browser, page: Path, shot: Path) -> dict:
     return widths
 
 
+def shown(browser) -> dict:
+    """{data-path: the cell's text as displayed} of the open page."""
+    pairs = browser.execute_script("return Array.from(document.querySelectorAll('[data-path]')).map(e => "
+                                   "[e.dataset.path, e.innerText.trim()])")
+    out = dict(pairs)
+    assert len(out) == len(pairs), "a data-path shown twice"
+    return out
+
+
+def table_rows(browser, table_id: str) -> list:
+    """The displayed cell texts of each data row of the table in element ``table_id``."""
+    return browser.execute_script(
+        "return Array.from(document.querySelectorAll('#' + arguments[0] + ' tr')).slice(1).map(r => "
+        "Array.from(r.querySelectorAll('td')).map(c => c.innerText.trim()))", table_id)
+
+
 def check_numbers(browser, doc: dict, must: tuple[str, ...]) -> int:
     """Every [data-path] cell shows the file's value at that path; ``must`` paths are among them."""
-    seen = {}
-    for td in browser.find_elements("css selector", "[data-path]"):
-        path = td.get_attribute("data-path")
-        seen[path] = td.text
-        assert td.text == fmt(at(doc, path)), (path, td.text, at(doc, path))
+    seen = shown(browser)
+    for path, txt in seen.items():
+        assert txt == fmt(at(doc, path)), (path, txt, at(doc, path))
     missing = [m for m in must if m not in seen]
     assert not missing, missing
     return len(seen)
@@ -170,8 +184,7 @@ def check_numbers(browser, doc: dict, must: tuple[str, ...]) -> int:
 def check_verdicts(browser, table_id: str, value_col: int, lower_col: int, upper_col: int) -> int:
     """Each row's verdict (last cell) says where its value lies against its bounds (as shown)."""
     n = 0
-    for tr in browser.find_elements("css selector", f"#{table_id} tr")[1:]:
-        cells = [td.text for td in tr.find_elements("tag name", "td")]
+    for cells in table_rows(browser, table_id):
         v, lo, hi = float(cells[value_col]), float(cells[lower_col]), float(cells[upper_col])
         want = "inside" if lo <= v <= hi else ("below the bounds" if v < lo else "above the bounds")
         assert cells[-1] == want, cells
@@ -211,8 +224,7 @@ def test_run_page_in_a_browser(browser, run_dir, tmp_path):
     # the NEES bounds the page computes are the χ² quantiles of the mean over the epochs
     from scipy.stats import chi2
 
-    row = browser.find_elements("css selector", "#summary-nees tr")[1]
-    cells = [td.text for td in row.find_elements("tag name", "td")]
+    cells = table_rows(browser, "summary-nees")[0]
     dof, ep = rep["nees"][cells[0]]["dof"], rep["nees"][cells[0]]["epochs"]
     assert cells[4] == fmt(float(chi2.ppf(0.025, dof * ep) / ep))
     assert cells[5] == fmt(float(chi2.ppf(0.975, dof * ep) / ep))
@@ -259,8 +271,7 @@ def test_kfsitl_report_on_a_copied_run_gives_the_same_numbers(browser, run_dir, 
     cells = {}
     for d, name in ((run_dir, "orig"), (copy, "copy")):
         load(browser, d / "report.html", tmp_path / f"{name}.png")
-        cells[name] = {td.get_attribute("data-path"): td.text for td in browser.find_elements("css selector",
-                                                                                             "[data-path]")}
+        cells[name] = shown(browser)
     assert cells["orig"] == cells["copy"] and len(cells["copy"]) > 60
     want = figures_expected(copy, RUN_FIGURES)
     assert {f"fig-innov-{k}" for k in rep["fusion"]} <= want
@@ -302,8 +313,13 @@ def test_campaign_page_in_a_browser(browser, campaign_dir, tmp_path):
     must = tuple(f"groups.{i}.rmse.{m}.median" for i in range(len(doc["groups"])) for m in ("roll", "horizontal"))
     check_numbers(browser, doc, must + ("runs", "ok", "groups.0.anees.9dof.value", "groups.0.nis.mag.mean"))
     assert check_verdicts(browser, "summary-anees", 5, 6, 7) == sum(len(g["anees"]) for g in doc["groups"])
-    r = kfsitl("report", str(campaign_dir), "--quiet")
-    assert r.returncode == 0 and r.stdout == "", r.stderr
+    # `kfsitl report` on the campaign folder (in process: the same code as the command) writes the same page
+    from tools.cli import main
+
+    before = page.read_text()
+    page.unlink()
+    assert main(["report", str(campaign_dir), "--quiet"]) == 0
+    assert page.read_text() == before
 
 
 # ---------------------------------------------------------------- bad DIR
