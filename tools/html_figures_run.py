@@ -56,9 +56,23 @@ def _error(est: dict, ref: dict, cols: tuple) -> np.ndarray:
     return wrap_deg(d) if cols is EULER else d
 
 
+def _limits(t: np.ndarray, t_from_s: float | None, *series) -> tuple[float, float] | None:
+    """y limits covering every series after ``t_from_s`` (default: the first tenth of the run), so that the
+    alignment transient does not flatten the rest of the figure; None when nothing is finite there."""
+    if t.size == 0:
+        return None
+    t0 = t_from_s if t_from_s is not None else t[0] + 0.1 * (t[-1] - t[0])
+    sel = t >= t0
+    vals = [np.abs(np.asarray(a)[sel]) for a in series if a is not None]
+    vals = [v[np.isfinite(v)] for v in vals]
+    hi = max((float(v.max()) for v in vals if v.size), default=0.0)
+    return (-1.15 * hi, 1.15 * hi) if hi > 0 else None
+
+
 def error_band(name: str, title: str, cols: tuple, sig_cols: tuple | None, est: dict, ref: dict,
-               ref_label: str, ekf2: dict | None = None):
-    """estimate − reference per axis with ±3σ of the filter (when ``sig_cols``) and EKF2's error beside it."""
+               ref_label: str, ekf2: dict | None = None, t_from_s: float | None = None):
+    """estimate − reference per axis with ±3σ of the filter (when ``sig_cols``) and EKF2's error beside it;
+    the y range is that after ``t_from_s`` (the transient before it runs off the panel)."""
     labels, unit = AXES[cols]
     e = _error(est, ref, cols)
     if not finite_any(e):
@@ -75,6 +89,9 @@ def error_band(name: str, title: str, cols: tuple, sig_cols: tuple | None, est: 
         if e2 is not None and finite_any(e2[:, k]):
             ax.plot(t[s], e2[s, k], lw=0.8, color="C3", label=f"EKF2 − {ref_label}")
         ax.axhline(0.0, color="k", lw=0.5)
+        lim = _limits(t, t_from_s, e[:, k], None if sig is None else sig[:, k], None if e2 is None else e2[:, k])
+        if lim is not None:
+            ax.set_ylim(*lim)
         ax.set_ylabel(f"{labels[k]} ({unit})")
         ax.grid(alpha=0.3)
     axes[0].legend(loc="upper right", fontsize=8)

@@ -172,13 +172,15 @@ def run_context(d: Path) -> dict:
     absent: list[str] = []
     timing = read_json(d / "timing.json") if (d / "timing.json").is_file() else None
     ref = "truth"
+    conv = rep.get("convergence_s") if isinstance(rep.get("convergence_s"), int | float) else None
     series = [("estimate", est, "C0"), (ref, truth, "k")]
     figs = [against_reference("attitude", "Attitude against truth", EULER, series),
             against_reference("velocity", "Velocity against truth", VEL, series),
             against_reference("position", "Position against truth", POS, series),
-            error_band("attitude-error", "Attitude error with ±3σ", EULER, SIG_EULER, est, truth, ref),
-            error_band("position-error", "Position error with ±3σ", POS, SIG_POS, est, truth, ref),
-            error_band("velocity-error", "Velocity error (no σ logged for velocity)", VEL, None, est, truth, ref)]
+            error_band("attitude-error", "Attitude error with ±3σ", EULER, SIG_EULER, est, truth, ref, t_from_s=conv),
+            error_band("position-error", "Position error with ±3σ", POS, SIG_POS, est, truth, ref, t_from_s=conv),
+            error_band("velocity-error", "Velocity error (no σ logged for velocity)", VEL, None, est, truth, ref,
+                       t_from_s=conv)]
     if (d / "nees.csv").is_file():
         figs.append(nees_figure(read_csv(d / "nees.csv"), rep.get("nees") or {}))
     else:
