@@ -221,6 +221,17 @@ def test_run_page_in_a_browser(browser, run_dir, tmp_path):
     assert n > 60
     assert check_verdicts(browser, "summary-nis", 1, 2, 3) == len(rep["nis"])
     assert check_verdicts(browser, "summary-nees", 1, 4, 5) == len(rep["nees"])
+    # the page's own data files agree with report.json: every task run is in its histogram, and the NEES
+    # series' mean after convergence is report.json's mean NEES
+    timing = json.loads((run_dir / "timing.json").read_text())
+    for task, h in timing["tasks"].items():
+        assert sum(h["counts"]) == rep["timing_us"][task]["runs"], task
+        assert len(h["edges_us"]) == len(h["counts"]) + 1 and h["edges_us"] == sorted(h["edges_us"])
+    nees = np.genfromtxt(run_dir / "nees.csv", delimiter=",", names=True)
+    after = nees["t_us"] >= rep["convergence_s"] * 1e6
+    for subset, v in rep["nees"].items():
+        assert np.mean(nees[f"nees_{subset}"][after]) == pytest.approx(v["mean"], rel=1e-7)
+        assert int(after.sum()) == v["epochs"]
     # the NEES bounds the page computes are the χ² quantiles of the mean over the epochs
     from scipy.stats import chi2
 
