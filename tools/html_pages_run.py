@@ -181,6 +181,10 @@ def run_context(d: Path) -> dict:
             error_band("position-error", "Position error with ±3σ", POS, SIG_POS, est, truth, ref, t_from_s=conv),
             error_band("velocity-error", "Velocity error (no σ logged for velocity)", VEL, None, est, truth, ref,
                        t_from_s=conv)]
+    for f, what in zip(figs[3:6], ("attitude", "position", "velocity"), strict=True):
+        if f is None:
+            absent.append(f"no {what} error figure: the estimate has no {what} on the run's rows (not aligned, "
+                          f"or a filter that does not estimate it)")
     if (d / "nees.csv").is_file():
         figs.append(nees_figure(read_csv(d / "nees.csv"), rep.get("nees") or {}))
     else:
