@@ -61,7 +61,7 @@ class RunConfig:
     realtime: bool = False
     mavlink_out: str | None = "udpout:127.0.0.1:14550"
     quiet: bool = False
-    progress: object = None       # callable(fraction) for progress display
+    progress: object = None       # callable(done_s, total_s): simulated seconds, at the start and after each block
     target_scale: float = 1.0     # emulated target: host time × K is charged against budgets and frames
     budgets: object = None        # firmware_sim.budgets.Budgets (None: the defaults)
     gnss_latency_ms: float | None = None   # override the profile's receiver latency (same noise streams)
@@ -226,6 +226,15 @@ def _tuning_layers(cfg: RunConfig) -> tuple:
     return tuple((origin, dict(table)) for origin, table in layers if table)
 
 
+def _progress_hook(cfg: RunConfig, n_ticks: int):
+    """(``cfg.progress`` or a no-op, the run's simulated seconds); the hook is told 0 s before the first block."""
+    total_s = n_ticks * TICK_US / 1e6
+    if cfg.progress is None:
+        return (lambda done_s, total_s: None), total_s
+    cfg.progress(0.0, total_s)
+    return cfg.progress, total_s
+
+
 def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     """Plant block → sensors → links → firmware ticks (and the 10 ms rows); host time per layer."""
     plant, sensors, lk, fw = rig.plant, rig.sensors, rig.lk, rig.fw
@@ -235,7 +244,6 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     cpu0 = time.process_time()
     fw.start(TICK_US)
     tick = 0
-    progress_every = max(1, n_ticks // 20)
     clock = time.perf_counter_ns
     layer_ns = {"plant": 0, "sensors": 0, "link_send": 0}
     pace = fw.pace if cfg.realtime else None
@@ -243,6 +251,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     tick_fn = fw.tick
     record = rec.row
     stop = cfg.stop or (lambda: False)
+    progress, total_s = _progress_hook(cfg, n_ticks)
     srec = rig.srec
     while tick < n_ticks and not stop():
         c0 = clock()
@@ -278,8 +287,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         if srec is not None:
             srec.after_block(tb)       # the block's receives are in: drain them into the stream's columns
         tick += len(tb_t)
-        if cfg.progress is not None and (tick % progress_every) < BLOCK:
-            cfg.progress(tick / n_ticks)
+        progress(tick * TICK_US / 1e6, total_s)
     return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": layer_ns,
             "ticks": tick}
 
@@ -334,8 +342,8 @@ def _replay_loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict
     pace = fw.pace if cfg.realtime else None
     tick_fn, record = fw.tick, rec.row
     stop = cfg.stop or (lambda: False)
+    progress, total_s = _progress_hook(cfg, n_ticks)
     tick = 0
-    progress_every = max(1, n_ticks // 20)
     while tick < n_ticks and not stop():
         tb = stream.truth_block(tick, min(BLOCK, n_ticks - tick))
         for k, t_us in enumerate(tb.t_us.tolist()):
@@ -345,8 +353,7 @@ def _replay_loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict
             if t_us % LOG_PERIOD_US == 0:
                 record(t_us, tb, k)
         tick += tb.t_us.size
-        if cfg.progress is not None and (tick % progress_every) < BLOCK:
-            cfg.progress(tick / n_ticks)
+        progress(tick * TICK_US / 1e6, total_s)
     return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": {},
             "ticks": tick}
 

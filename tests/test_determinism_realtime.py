@@ -15,7 +15,7 @@ def test_same_seed_gives_byte_identical_outputs(tmp_path):
         out = tmp_path / f"r{i}"
         r = kfsitl("run", "--duration", "6", "--seed", "7", "--out", str(out), "--mavlink-out", "none", "--quiet")
         assert r.returncode == 0, r.stderr
-        assert r.stdout == ""                      # --quiet
+        assert r.stdout.startswith("  simulated 6.0 s\n")   # --quiet: the summary only (issue 16)
         outs.append(out)
     for name in ("estimate.csv", "truth.csv", "telemetry.tlog"):
         assert (outs[0] / name).read_bytes() == (outs[1] / name).read_bytes(), name

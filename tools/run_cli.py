@@ -72,7 +72,8 @@ def add_run_parser(sub, filters: dict) -> None:
     r.add_argument("--sensors", default=None, metavar="FILE",
                    help="replay a sensor stream written by --record-sensors instead of the plant and links (no "
                         "JSBSim); --scenario, --seed, --duration and --links may only repeat the stream's")
-    r.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    r.add_argument("--quiet", action="store_true",
+                   help="print only the summary (and errors): no start line, compile notice or progress bar")
 
 
 def _mavlink_url(text: str) -> str | None:
@@ -170,16 +171,16 @@ def cmd_run(args) -> int:
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
     from tools.interrupt import StopOnCtrlC
+    from tools.progress import ProgressBar, bar_enabled
     from tools.report import write_outputs
 
-    def progress(frac: float) -> None:
-        print(f"\r  simulating... {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
-
+    total_s = stream.duration_s if stream is not None else float(args.duration or sc["duration_s"])
+    bar = ProgressBar("simulating", total_s, enabled=bar_enabled(args.quiet))   # tools/progress.py
     ctrl_c = StopOnCtrlC()
     cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
                     duration_s=args.duration if stream is None else stream.duration_s, out_dir=out,
                     realtime=args.realtime, mavlink_out=url,
-                    quiet=args.quiet, progress=None if args.quiet or not sys.stderr.isatty() else progress,
+                    quiet=args.quiet, progress=bar.on_block if bar.enabled else None,
                     budgets=load_budgets(), links=args.links, smooth=args.smooth, plant=args.plant,
                     px4_sim=args.px4_sim, stop=ctrl_c.requested, sensors=stream,
                     record_sensors=out / STREAM_FILE if args.record_sensors else None,
@@ -196,12 +197,10 @@ def cmd_run(args) -> int:
 
     warm_kernels(args.filter, args.dtype, quiet=args.quiet)     # first-use compile: visible, not in "start-up"
     try:
-        with ctrl_c:
+        with ctrl_c, bar:
             res = run(cfg)
     except (ZenohError, LinkSetupError, ScenarioError, MavlinkUrlError) as e:
         raise UsageError(str(e)) from None
-    if cfg.progress is not None:
-        print(file=sys.stderr)
     if args.smooth:
         from tools.smooth import smooth_run
 
@@ -210,8 +209,8 @@ def cmd_run(args) -> int:
         except ValueError as e:
             raise UsageError(f"--smooth: {e}") from None
     rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=ctrl_c.stopped)
+    print_summary(rep, out)             # the one thing --quiet prints (issue 16)
     if not args.quiet:
-        print_summary(rep, out)
         note = (rep.get("links", {}).get("zenoh") or {}).get("note")
         if note:
             print(f"kfsitl: note: zenoh: {note}", file=sys.stderr)

@@ -1,0 +1,164 @@
+"""Progress bars (issue 16): shown on a terminal with simulated time, ETA and RTF; silent with --quiet and when
+stdout is not a terminal; the summary unchanged. Plus the formatting of tools/progress.py."""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+import select
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import ROOT, kfsitl
+from tools.progress import (
+    ProgressBar,
+    bar_enabled,
+    eta_s,
+    format_done,
+    format_eta,
+    format_rtf,
+    realtime_factor,
+    status_text,
+)
+
+RUN = ("run", "--duration", "12", "--mavlink-out", "none", "--zenoh", "none", "--seed", "3")
+# the lines of the summary that depend on the host's speed: their numbers are masked before comparing
+TIMED = ("  real-time factor", "  estimator step")
+
+
+def on_a_terminal(args: list[str], timeout: float = 300) -> tuple[int, bytes]:
+    """Run the CLI with stdout and stderr on one pseudo-terminal (as in a user's shell): (exit code, bytes)."""
+    import pty
+
+    master, slave = pty.openpty()
+    env = dict(os.environ, MPLBACKEND="Agg", COLUMNS="140", LINES="40", TERM="xterm-256color")
+    env.pop("NO_COLOR", None)
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], cwd=ROOT, stdin=subprocess.DEVNULL,
+                         stdout=slave, stderr=slave, env=env, start_new_session=True)
+    os.close(slave)
+    chunks, deadline = [], time.monotonic() + timeout
+    try:
+        while time.monotonic() < deadline:
+            r, _, _ = select.select([master], [], [], 0.5)
+            if r:
+                try:
+                    data = os.read(master, 65536)
+                except OSError:             # the child closed the terminal
+                    break
+                if not data:
+                    break
+                chunks.append(data)
+            elif p.poll() is not None:
+                break
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+            p.wait()
+        os.close(master)
+    return p.returncode, b"".join(chunks)
+
+
+def screen_lines(text: str) -> list[str]:
+    """What a terminal would show of each line: escape sequences dropped, a line's last carriage return wins."""
+    text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", text.replace("\r\n", "\n"))
+    return [s.rsplit("\r", 1)[-1] for s in text.split("\n")]
+
+
+def summary_of(text: str) -> list[str]:
+    """The summary lines (from "  simulated"), the host-timed lines' numbers masked."""
+    lines = screen_lines(text)
+    start = next(i for i, s in enumerate(lines) if s.startswith("  simulated "))
+    return [re.sub(r"[0-9.]+", "#", s) if s.startswith(TIMED) else s for s in lines[start:]]
+
+
+# ---- formatting (pure) ----
+
+def test_rtf_and_eta_figures():
+    assert realtime_factor(20.0, 4.0) == 5.0
+    assert realtime_factor(0.0, 4.0) is None and realtime_factor(3.0, 0.0) is None
+    assert eta_s(left=15.0, done=5.0, wall_s=2.0) == pytest.approx(6.0)    # 2.5 units/s
+    assert eta_s(left=-1.0, done=5.0, wall_s=2.0) == 0.0
+    assert eta_s(left=10.0, done=0.0, wall_s=2.0) is None
+
+
+def test_formatting():
+    assert format_eta(None) == "ETA --:--"
+    assert format_eta(5.4) == "ETA 0:05"
+    assert format_eta(125.0) == "ETA 2:05"
+    assert format_eta(3725.0) == "ETA 1:02:05"
+    assert format_rtf(None) == "RTF --"
+    assert format_rtf(4.254) == "RTF 4.25×"
+    assert format_rtf(42.54) == "RTF 42.5×"
+    assert format_rtf(425.4) == "RTF 425×"
+    assert format_rtf(12345.6) == "RTF 12346×"
+    assert format_done(12.04, 20.0, "s") == "12.0/20.0 s"
+    assert format_done(3, 10, "runs") == "3/10 runs"
+    # 8 of 20 s done in 2 s of wall time since the first report (at 0 s): 4× real time, 12 s left = 3 s
+    assert status_text(8.0, 20.0, "s", 2.0, 8.0, 8.0) == "8.0/20.0 s  ETA 0:03  RTF 4×"
+    assert status_text(2, 5, "runs", 10.0, 2, 40.0, note="2 done, 0 failed") == \
+        "2/5 runs  2 done, 0 failed  ETA 0:15  RTF 4×"
+
+
+def test_bar_enabled_decision(monkeypatch):
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setenv("TERM", "xterm")
+    assert bar_enabled(False, Tty()) is True
+    assert bar_enabled(True, Tty()) is False                 # --quiet
+    assert bar_enabled(False, io.StringIO()) is False        # piped / redirected
+    monkeypatch.setenv("TERM", "dumb")
+    assert bar_enabled(False, Tty()) is False
+
+
+def test_disabled_bar_is_inert(capsys):
+    with ProgressBar("x", 10.0, enabled=False) as bar:
+        bar.on_block(0.0, 10.0)
+        bar.on_block(5.0, 10.0)
+    assert capsys.readouterr() == ("", "")
+
+
+# ---- the run command ----
+
+@pytest.mark.timeout(600)
+def test_piped_run_has_no_control_codes_and_the_quiet_summary(tmp_path):
+    """stdout and stderr piped: no escape sequence, no carriage return; --quiet prints the same summary only."""
+    r = kfsitl(*RUN, "--out", str(tmp_path / "a"))
+    assert r.returncode == 0, r.stderr
+    both = r.stdout + r.stderr
+    assert "\x1b" not in both and "\r" not in both
+    q = kfsitl(*RUN, "--out", str(tmp_path / "b"), "--quiet")
+    assert q.returncode == 0, q.stderr
+    assert q.stderr == ""
+    assert q.stdout.startswith("  simulated 12.0 s\n")      # only the summary: no start line
+    assert "\x1b" not in q.stdout and "\r" not in q.stdout
+    assert summary_of(r.stdout) == summary_of(q.stdout.replace(str(tmp_path / "b"), str(tmp_path / "a")))
+
+
+@pytest.mark.timeout(600)
+def test_run_on_a_terminal_shows_simulated_time_eta_and_rtf(tmp_path):
+    rc, raw = on_a_terminal([*RUN, "--out", str(tmp_path / "t"), "--duration", "20"])
+    text = raw.decode(errors="replace")
+    assert rc == 0, text
+    assert "simulating" in text and "━" in text
+    assert re.search(r"\d+\.\d/20\.0 s", text), text           # simulated time / total
+    assert re.search(r"ETA \d+:\d\d", text), text
+    assert re.search(r"RTF [0-9.]+×", text), text
+    # the bar is transient: the summary after it is the plain summary
+    assert summary_of(text)[0] == "  simulated 20.0 s"
+
+
+@pytest.mark.timeout(600)
+def test_quiet_run_on_a_terminal_prints_only_the_summary(tmp_path):
+    rc, raw = on_a_terminal([*RUN, "--out", str(tmp_path / "q"), "--quiet"])
+    text = raw.decode(errors="replace")
+    assert rc == 0, text
+    assert "\x1b" not in text and "simulating" not in text and "ETA" not in text
+    assert text.replace("\r\n", "\n").startswith("  simulated 12.0 s\n"), text
