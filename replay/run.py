@@ -52,6 +52,8 @@ class ReplayOptions:
     mavlink_out: str | None = None
     tlog_path: Path | None = None
     realtime: bool = False
+    progress: object = None        # callable(done_s, total_s): log seconds replayed, at the start and every 1 s
+
 
 
 @dataclass
@@ -114,8 +116,15 @@ def home_of(log: LogData) -> tuple[float, float, float]:
     return (float(g["lat_deg"][k]), float(g["lon_deg"][k]), float(g["alt_m"][k]))
 
 
-def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
-    """Tick every 1 ms; a 10 ms row of the snapshot; each fused measurement's innovation and NIS."""
+PROGRESS_US = 1_000_000
+
+
+def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool, progress=None):
+    """Tick every 1 ms; a 10 ms row of the snapshot; each fused measurement's innovation and NIS.
+
+    ``progress(done_s, total_s)`` (optional) is told the log seconds replayed before the first tick, then
+    every ``PROGRESS_US`` of log time and at the end.
+    """
     n_rows = (t_last - t_first) // ROW_US + 2
     t_rows = np.zeros(n_rows, np.int64)
     rows = np.full((n_rows, len(fw.snapshot())), np.nan)
@@ -125,8 +134,13 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
     innov = {k: [] for _, k in kinds}
     tick, snapshot = fw.tick, fw.snapshot
     n_fus, i = est.fusions, 0
+    total_s = (t_last - t_first) * 1e-6
+    next_report = t_first if progress is not None else t_last + 1     # never, without a hook
     fw.start(t_first)
     for t in range(t_first, t_last + 1, TICK_US):
+        if t >= next_report:
+            progress((t - t_first) * 1e-6, total_s)
+            next_report += PROGRESS_US
         tick(t)
         if pace:
             fw.pace(t)
@@ -144,6 +158,8 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
             if fw.initialised:
                 rows[i] = snapshot()
             i += 1
+    if progress is not None:
+        progress(total_s, total_s)
     return t_rows[:i], rows[:i], innov
 
 
@@ -210,7 +226,7 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     fw = Firmware(firmware_config(log, mapped, opts, home, m_ned), imu_rx, sensor_rx)
     t_first = (t_from // TICK_US + 1) * TICK_US
     c0 = time.process_time()
-    t_rows, rows, innov = _loop(fw, t_first, t_to + TICK_US, opts.realtime)
+    t_rows, rows, innov = _loop(fw, t_first, t_to + TICK_US, opts.realtime, opts.progress)
     cpu_s = time.process_time() - c0
     fw.close()
     fw_rep = fw.report()

@@ -162,3 +162,31 @@ def test_quiet_run_on_a_terminal_prints_only_the_summary(tmp_path):
     assert rc == 0, text
     assert "\x1b" not in text and "simulating" not in text and "ETA" not in text
     assert text.replace("\r\n", "\n").startswith("  simulated 12.0 s\n"), text
+
+
+# ---- replay ----
+
+TAKEOFF = ROOT.parent / "shared" / "data" / "ulog" / "sitl_pyulog_px4_events_takeoff.ulg"
+needs_log = pytest.mark.skipif(not TAKEOFF.is_file(), reason=f"shared log absent: {TAKEOFF} (../shared/data/ulog/)")
+
+
+@needs_log
+@pytest.mark.timeout(600)
+def test_replay_bar_on_a_terminal_and_none_when_piped(tmp_path):
+    args = ["replay", str(TAKEOFF), "--to", "12"]
+    rc, raw = on_a_terminal([*args, "--out", str(tmp_path / "t")])
+    text = raw.decode(errors="replace")
+    assert rc == 0, text
+    assert "replaying eskf" in text and re.search(r"\d+\.\d/1\d\.\d s", text), text
+    assert re.search(r"ETA \d+:\d\d", text) and re.search(r"RTF [0-9.]+×", text), text
+    shown = [s for s in screen_lines(text) if s.strip()]
+    assert shown[-1].startswith("  done in "), shown          # the bar left nothing behind
+    r = kfsitl(*args, "--out", str(tmp_path / "p"))
+    assert r.returncode == 0, r.stderr
+    assert "\x1b" not in r.stdout + r.stderr and "\r" not in r.stdout + r.stderr
+
+    def summary(lines):        # the per-filter line and its notes; the speed (host-timed) masked
+        return [re.sub(r"[0-9]+× log time", "#× log time", s) for s in lines if s.startswith("  ")
+                and not s.startswith("  done in ")]
+    assert summary(shown) == summary(s.replace(str(tmp_path / "p"), str(tmp_path / "t"))
+                                     for s in r.stdout.splitlines())

@@ -92,11 +92,16 @@ def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
     out = prepare_out(out)
     clean_out_dir(out, REPLAY_FILES)
     warm_kernels(flt, args.dtype, quiet=args.quiet)
+    from tools.progress import ProgressBar, bar_enabled
+
+    bar = ProgressBar(f"replaying {flt}", 0.0, enabled=bar_enabled(args.quiet))     # total: the window's
     opts = ReplayOptions(filter=flt, dtype=args.dtype, ekf2_overrides=ekf2, firmware_params=ours,
                          from_s=args.from_s, to_s=args.to_s, convergence_s=args.convergence, mavlink_out=url,
-                         tlog_path=out / "telemetry.tlog", realtime=args.realtime)
+                         tlog_path=out / "telemetry.tlog", realtime=args.realtime,
+                         progress=bar.on_block if bar.enabled else None)
     try:
-        res = replay(log, opts)
+        with bar:
+            res = replay(log, opts)
     except ReplayInputError as e:
         raise UsageError(str(e)) from None
     write_replay(res, out)
