@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -282,6 +283,7 @@ def test_progress_bar_on_a_terminal_and_silent_with_quiet(tmp_path):
     rc, text = _on_a_terminal([*args, "--seeds", "1", "--out", str(tmp_path / "a")])
     assert rc == 0, text
     assert "━" in text and "1 done, 0 failed, 0 remaining" in text and "ETA" in text
+    assert "1/1 runs" in text and re.search(r"RTF [0-9.]+×", text), text       # tools/progress.py (issue 16)
     rc, text = _on_a_terminal([*args, "--seeds", "2", "--out", str(tmp_path / "b"), "--quiet"])
     assert rc == 0 and text.strip() == "", text
     assert len(read_parquet(tmp_path / "b" / "runs.parquet")) == 1

@@ -17,12 +17,12 @@ import dataclasses
 import json
 import logging
 import os
-import sys
 import time
 from pathlib import Path
 
 from tools.campaign_spec import CampaignSpec, code_version, expand
 from tools.campaign_store import ResultStore, write_parquet
+from tools.progress import bar_enabled
 
 WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
               "NUMBA_NUM_THREADS": "1"}
@@ -33,32 +33,28 @@ class CampaignError(RuntimeError):
 
 
 class _Progress:
-    """A rich progress bar on stdout: done, failed, remaining and the ETA; None-safe when silent."""
+    """The campaign's bar (tools/progress.py): runs done / total, done, failed and remaining, ETA, and the
+    real-time factor of the campaign so far (simulated seconds of the finished runs per wall second)."""
 
     def __init__(self, total: int, done: int, enabled: bool):
-        self.done, self.failed, self.total = done, 0, total
-        self._bar = None
-        if enabled:
-            from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+        from tools.progress import ProgressBar
 
-            self._bar = Progress(TextColumn("campaign"), BarColumn(),
-                                 TextColumn("{task.fields[done]} done, {task.fields[failed]} failed, "
-                                            "{task.fields[left]} remaining"),
-                                 TextColumn("ETA"), TimeRemainingColumn())
-            self._id = self._bar.add_task("runs", total=total, completed=done, done=done, failed=0,
-                                          left=total - done)
-            self._bar.start()
+        self.done, self.failed, self.total, self.sim_s = done, 0, total, 0.0
+        self._bar = ProgressBar("campaign", total, enabled=enabled, unit="runs")
+        self._bar.__enter__()
+        self._bar.update(done, sim_s=0.0, note=self._note())
 
-    def add(self, ok: bool) -> None:
+    def _note(self) -> str:
+        return f"{self.done} done, {self.failed} failed, {self.total - self.done - self.failed} remaining"
+
+    def add(self, ok: bool, sim_s: float) -> None:
         self.done += ok
         self.failed += not ok
-        if self._bar is not None:
-            self._bar.update(self._id, advance=1, done=self.done, failed=self.failed,
-                             left=self.total - self.done - self.failed)
+        self.sim_s += sim_s
+        self._bar.update(self.done + self.failed, sim_s=self.sim_s, note=self._note())
 
     def close(self) -> None:
-        if self._bar is not None:
-            self._bar.stop()
+        self._bar.__exit__(None, None, None)
 
 
 def _client(workers: int | None, scheduler: str | None):
@@ -92,7 +88,7 @@ def _store_results(fut, task, store: ResultStore, progress: _Progress) -> None:
         results = _failed_rows(task, f"{type(exc).__name__}: {(str(exc).splitlines() or [''])[0]}")
     for r in results:
         store.put(r["row"], r["series"])
-        progress.add(bool(r["row"]["ok"]))
+        progress.add(bool(r["row"]["ok"]), float(r["row"].get("duration_s") or 0.0))   # a failed row has none
     fut.release()
 
 
@@ -166,7 +162,7 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
             if client is None:
                 _warm_local(spec, quiet)
                 client, cluster = _client(workers, None)
-            progress = _Progress(total, skipped, enabled=not quiet and sys.stdout.isatty())
+            progress = _Progress(total, skipped, enabled=bar_enabled(quiet))
             t_runs = time.perf_counter()
             try:
                 _submit_and_collect(client, todo, store, progress)
