@@ -127,11 +127,19 @@ def test_disabled_bar_is_inert(capsys):
 
 # ---- the run command ----
 
-@pytest.mark.timeout(600)
-def test_piped_run_has_no_control_codes_and_the_quiet_summary(tmp_path):
-    """stdout and stderr piped: no escape sequence, no carriage return; --quiet prints the same summary only."""
-    r = kfsitl(*RUN, "--out", str(tmp_path / "a"))
+@pytest.fixture(scope="module")
+def piped(tmp_path_factory):
+    """A run with stdout and stderr piped: (its out dir, the completed process)."""
+    out = tmp_path_factory.mktemp("piped") / "a"
+    r = kfsitl(*RUN, "--out", str(out))
     assert r.returncode == 0, r.stderr
+    return out, r
+
+
+@pytest.mark.timeout(600)
+def test_piped_run_has_no_control_codes_and_the_quiet_summary(tmp_path, piped):
+    """stdout and stderr piped: no escape sequence, no carriage return; --quiet prints the same summary only."""
+    a, r = piped
     both = r.stdout + r.stderr
     assert "\x1b" not in both and "\r" not in both
     q = kfsitl(*RUN, "--out", str(tmp_path / "b"), "--quiet")
@@ -139,20 +147,24 @@ def test_piped_run_has_no_control_codes_and_the_quiet_summary(tmp_path):
     assert q.stderr == ""
     assert q.stdout.startswith("  simulated 12.0 s\n")      # only the summary: no start line
     assert "\x1b" not in q.stdout and "\r" not in q.stdout
-    assert summary_of(r.stdout) == summary_of(q.stdout.replace(str(tmp_path / "b"), str(tmp_path / "a")))
+    assert summary_of(r.stdout) == summary_of(q.stdout.replace(str(tmp_path / "b"), str(a)))
 
 
 @pytest.mark.timeout(600)
-def test_run_on_a_terminal_shows_simulated_time_eta_and_rtf(tmp_path):
-    rc, raw = on_a_terminal([*RUN, "--out", str(tmp_path / "t"), "--duration", "20"])
+def test_run_on_a_terminal_shows_simulated_time_eta_and_rtf(tmp_path, piped):
+    a, r = piped
+    rc, raw = on_a_terminal([*RUN, "--out", str(tmp_path / "t")])
     text = raw.decode(errors="replace")
     assert rc == 0, text
     assert "simulating" in text and "━" in text
-    assert re.search(r"\d+\.\d/20\.0 s", text), text           # simulated time / total
+    assert re.search(r"\d+\.\d/12\.0 s", text), text           # simulated time / total
     assert re.search(r"ETA \d+:\d\d", text), text
     assert re.search(r"RTF [0-9.]+×", text), text
-    # the bar is transient: the summary after it is the plain summary
-    assert summary_of(text)[0] == "  simulated 20.0 s"
+    # the bar is transient: the summary after it is the piped run's
+    assert summary_of(text) == summary_of(r.stdout.replace(str(a), str(tmp_path / "t")))
+    # and the per-block hook changed no output
+    for name in ("estimate.csv", "truth.csv", "telemetry.tlog"):
+        assert (tmp_path / "t" / name).read_bytes() == (a / name).read_bytes(), name
 
 
 @pytest.mark.timeout(600)
