@@ -43,11 +43,12 @@ def static_truth(t_us: np.ndarray) -> TruthBlock:
                       alt_m=np.zeros(n))
 
 
-def simulate_static_imu(imu_cfg: dict, seed: int, duration_s: float, chunk: int = 200_000):
+def simulate_static_imu(imu_cfg: dict, seed: int, duration_s: float, chunk: int = 200_000, progress=None):
     """Run the IMU model for ``duration_s`` on a static truth sampled at the IMU's own period.
 
     Returns ``(rate_hz, gyro_b_rps (m, 3), accel_b_mps2 (m, 3))``. The truth grid equals the IMU
     period, so each truth row is one IMU sample (the model's interval mean is then the row itself).
+    ``progress(done_s, total_s)`` (optional) is told the simulated seconds before the first chunk and after each.
     """
     model = ImuModel(imu_cfg, seed)
     period = model.period_us
@@ -56,6 +57,8 @@ def simulate_static_imu(imu_cfg: dict, seed: int, duration_s: float, chunk: int 
     accel = np.empty((m, 3))
     truth = static_truth(np.zeros(min(chunk, m), np.int64))
     k = 0
+    if progress is not None:
+        progress(0.0, m * period * 1e-6)
     while k < m:
         n = min(chunk, m - k)
         tb = truth if n == truth.t_us.shape[0] else static_truth(np.zeros(n, np.int64))
@@ -64,6 +67,8 @@ def simulate_static_imu(imu_cfg: dict, seed: int, duration_s: float, chunk: int 
         gyro[k:k + n] = a.gyro_b_rps
         accel[k:k + n] = a.accel_b_mps2
         k += n
+        if progress is not None:
+            progress(k * period * 1e-6, m * period * 1e-6)
     return 1e6 / period, gyro, accel
 
 
@@ -113,14 +118,14 @@ def analyse(x: np.ndarray, rate_hz: float) -> dict:
     return {"N": noise_density(t_w, ad_w, rate_hz), "B": b, "tau_min_s": tau_min, "taus_s": taus, "adev": ad}
 
 
-def characterise(imu_cfg: dict, seed: int = 1, duration_s: float = 7200.0, axes=range(3)) -> dict:
+def characterise(imu_cfg: dict, seed: int = 1, duration_s: float = 7200.0, axes=range(3), progress=None) -> dict:
     """Allan read-outs of every requested axis against the profile's figures.
 
     Returns ``{"gyro": [...], "accel": [...]}``, each entry a dict with the measured and profile
-    N and B (profile units) and the τ of the minimum.
+    N and B (profile units) and the τ of the minimum. ``progress``: see :func:`simulate_static_imu`.
     """
     cfg = section_config("imu", imu_cfg)
-    rate, gyro, accel = simulate_static_imu(cfg, seed, duration_s)
+    rate, gyro, accel = simulate_static_imu(cfg, seed, duration_s, progress=progress)
     out = {}
     for name, data, n_scale, b_scale, n_prof, b_prof in (
             ("gyro", gyro, 1.0 / DEG, 3600.0 / DEG, cfg["gyro_noise_dps_rthz"], cfg["gyro_bias_instability_dph"]),
@@ -133,3 +138,46 @@ def characterise(imu_cfg: dict, seed: int = 1, duration_s: float = 7200.0, axes=
                          "taus_s": r["taus_s"], "adev": r["adev"]})
         out[name] = rows
     return out
+
+
+# ---- a recorded stretch (kfsitl allan FILE): N, B and K from one fit of the whole curve ----
+
+#: K is reported when the +½ (rate-random-walk) term is at least this share of the fitted σ² at the longest τ
+K_RESOLVED_SHARE = 1.0 / 3.0
+
+
+def noise_terms(taus: np.ndarray, adev: np.ndarray, record_s: float) -> dict:
+    """White noise N, flat floor and rate random walk K from σ²(τ) = N²/τ + C + K²τ/3 (IEEE Std 952).
+
+    A non-negative weighted least-squares fit of the Allan variance (``scipy.optimize.nnls``), each τ weighted
+    by the inverse of its relative uncertainty (≈ √(τ/T) for the overlapping estimator: about T/τ independent
+    intervals), so that every decade of τ counts. N is the −½ line at τ = 1 s (√(N²)), K the +½ line at
+    τ = 3 s (σ(3 s) of that term alone). Units: the signal's (e.g. rad/s/√Hz and rad/s/√s for a rate in rad/s).
+    ``K`` is None when the +½ term is under ``K_RESOLVED_SHARE`` of σ² at the longest τ: the curve does not
+    rise there (a stretch too short to see the random walk), and the fit's K would be noise.
+    """
+    from scipy.optimize import nnls
+
+    var = adev ** 2
+    a = np.column_stack([1.0 / taus, np.ones_like(taus), taus / 3.0])
+    w = 1.0 / (var * np.sqrt(taus / record_s))
+    (n2, c, k2), _ = nnls(a * w[:, None], var * w)
+    t_end = float(taus[-1])
+    fitted_end = n2 / t_end + c + k2 * t_end / 3.0
+    k_ok = fitted_end > 0.0 and k2 * t_end / 3.0 >= K_RESOLVED_SHARE * fitted_end
+    return {"N": float(np.sqrt(n2)), "floor": float(np.sqrt(c)), "K": float(np.sqrt(k2)) if k_ok else None,
+            "K_fit": float(np.sqrt(k2))}
+
+
+def analyse_record(x: np.ndarray, rate_hz: float) -> dict:
+    """N, B and K of one axis of a recorded static stretch, in the signal's units; the curve too.
+
+    The overlapping Allan deviation at every τ from 2 samples to T/20 (``default_taus``, full rate: a real
+    stretch is minutes, not hours); N and K from :func:`noise_terms`; B = σ_min / 0.664 over the same τ.
+    ``B_at_longest_tau``: the minimum is the longest τ read, so the true B is no larger (the curve still falls).
+    """
+    taus, ad = allan_deviation(x, rate_hz)
+    terms = noise_terms(taus, ad, x.shape[0] / rate_hz)
+    b, tau_min = bias_instability(taus, ad)
+    return {**terms, "B": b, "tau_min_s": tau_min, "B_at_longest_tau": bool(tau_min >= taus[-1]),
+            "taus_s": taus, "adev": ad}

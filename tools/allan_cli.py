@@ -88,14 +88,17 @@ def b_off_note(sensor: str, n: float, k: float) -> str:
                    f"K = {k:g} {_K_UNIT[sensor]} predict {b:.3g} {_B_UNIT[sensor]}.")
 
 
-def allan_report(profile_name: str, hours: float, seed: int = 1) -> dict:
-    """Characterise the profile's IMU; returns a JSON-ready dict (curves included)."""
+def allan_report(profile_name: str, hours: float, seed: int = 1, progress=None) -> dict:
+    """Characterise the profile's IMU; returns a JSON-ready dict (curves included).
+
+    ``progress(done_s, total_s)``: told the simulated seconds after each chunk (hil.allan.simulate_static_imu).
+    """
     from hil.allan import characterise
     from hil.sensors import load_profile
 
     check_hours(hours)
     prof = load_profile(profile_name)  # ValueError with the known names on a bad one
-    res = characterise(prof["imu"], seed=seed, duration_s=hours * 3600.0)
+    res = characterise(prof["imu"], seed=seed, duration_s=hours * 3600.0, progress=progress)
     out = {"profile": prof.get("name", profile_name), "hours": hours, "seed": seed,
            "units": {"gyro": {"N": "deg/s/rtHz", "B": "deg/h"}, "accel": {"N": "ug/rtHz", "B": "ug"}}}
     for sensor in ("gyro", "accel"):
@@ -125,14 +128,108 @@ def print_report(rep: dict) -> None:
         print(note)
 
 
-def run_allan(profile: str, hours: float, json_path: str | None, seed: int = 1) -> int:
+def file_report(path: str, from_s: float | None = None, to_s: float | None = None) -> dict:
+    """N, B and K per axis of a log's static stretch (tools/allan_log.py, hil.allan.analyse_record); JSON-ready.
+
+    Units as the profile report's: gyro N °/s/√Hz, B °/h, K °/s/√s; accelerometer N µg/√Hz, B µg, K m/s²/√s.
+    """
+    import numpy as np
+
+    from hil.allan import analyse_record
+    from hil.sensors import DEG, G0
+    from tools.allan_log import chosen_stretch, read_imu
+
+    rec = read_imu(path)
+    i0, i1, auto = chosen_stretch(rec, from_s, to_s)
+    t_s = (rec.t_us - rec.t_us[0]) * 1e-6
+    seg_s = (rec.t_us[i1 - 1] - rec.t_us[i0]) * 1e-6
+    rate = (i1 - i0 - 1) / seg_s
+    out = {"file": str(path), "source": rec.source, "rate_hz": rate, "log_span_s": rec.span_s(),
+           "stretch_s": [float(t_s[i0]), float(t_s[i1 - 1])], "stretch_auto": auto, "samples": i1 - i0,
+           "units": {"gyro": {"N": "deg/s/rtHz", "B": "deg/h", "K": "deg/s/rts"},
+                     "accel": {"N": "ug/rtHz", "B": "ug", "K": "m/s^2/rts"}}, "notes": []}
+    for sensor, data, n_k, b_k in (("gyro", rec.gyro_rps, 1.0 / DEG, 3600.0 / DEG),
+                                   ("accel", rec.accel_mps2, 1e6 / G0, 1e6 / G0)):
+        k_k = 1.0 / DEG if sensor == "gyro" else 1.0
+        rows = []
+        for a in range(3):
+            r = analyse_record(np.ascontiguousarray(data[i0:i1, a]), rate)
+            rows.append({"axis": "xyz"[a], "N": r["N"] * n_k, "B": r["B"] * b_k,
+                         "K": None if r["K"] is None else r["K"] * k_k, "tau_min_s": r["tau_min_s"],
+                         "B_at_longest_tau": r["B_at_longest_tau"],
+                         "taus_s": [float(t) for t in r["taus_s"]], "adev": [float(v) for v in r["adev"]]})
+        out[sensor] = rows
+    if any(r["K"] is None for s in ("gyro", "accel") for r in out[s]):
+        out["notes"].append(f"K n/r: not resolved, the Allan curve does not rise by τ = T/20 "
+                            f"({seg_s / 20:.1f} s): a longer static stretch is needed to see the rate random walk")
+    if any(r["B_at_longest_tau"] for s in ("gyro", "accel") for r in out[s]):
+        out["notes"].append("B ≤: the minimum is at the longest τ read, so the bias instability is at most that")
+    return out
+
+
+def print_file_report(rep: dict) -> None:
+    a, b = rep["stretch_s"]
+    how = "found automatically" if rep["stretch_auto"] else "chosen with --from/--to"
+    print(f"Allan deviation of {rep['file']} ({rep['source']} at {rep['rate_hz']:.0f} Hz): static stretch "
+          f"{a:.1f}–{b:.1f} s of {rep['log_span_s']:.1f} s ({b - a:.1f} s, {rep['samples']} samples, {how})")
+    print(f"{'sensor':7s} {'axis':4s} {'N':>12s} {'B':>12s} {'K':>12s}  τ(σmin)")
+    for sensor, nu, bu, ku in (("gyro", "°/s/√Hz", "°/h", "°/s/√s"), ("accel", "µg/√Hz", "µg", "m/s²/√s")):
+        for r in rep[sensor]:
+            k = "n/r" if r["K"] is None else f"{r['K']:.4g}"
+            bb = ("≤ " if r["B_at_longest_tau"] else "") + f"{r['B']:.4g}"
+            print(f"{sensor:7s} {r['axis']:4s} {r['N']:12.5g} {bb:>12s} {k:>12s}  {r['tau_min_s']:.2f} s")
+        print(f"{'':7s} units: N in {nu}, B in {bu}, K in {ku}")
+    for note in rep["notes"]:
+        print(note)
+    if rep.get("plot"):
+        print(f"plot: {rep['plot']}")
+
+
+def default_plot_path(file: str, json_path: str | None) -> Path:
+    """Next to ``--json`` (same stem, .png), else runs/allan-<log stem>.png (as run and replay use runs/)."""
+    if json_path is not None:
+        return Path(json_path).with_suffix(".png")
+    return Path("runs") / f"allan-{Path(file).stem}.png"
+
+
+def run_allan_file(file: str, json_path: str | None, plot_path: str | None, from_s: float | None,
+                   to_s: float | None) -> int:
+    """``kfsitl allan FILE``: the report, the plot and the JSON; bad input is an AllanInputError (one line)."""
+    from tools.allan_log import AllanFileError
+    from tools.outputs import OutputPathError, check_out_file
+
+    plot = Path(plot_path) if plot_path is not None else default_plot_path(file, json_path)
+    try:
+        if plot_path is None:
+            plot.parent.mkdir(parents=True, exist_ok=True)
+        check_out_file(str(plot), "--plot")
+        rep = file_report(file, from_s, to_s)
+    except (AllanFileError, OutputPathError) as e:
+        raise AllanInputError(str(e)) from None
+    except OSError as e:
+        raise AllanInputError(f"cannot write the plot {str(plot)!r}: {e.strerror or e}") from None
+    except ImportError as e:
+        raise AllanInputError(f"kfsitl allan needs allantools (pip install allantools): {e}") from None
+    from tools.allan_plot import plot_allan
+
+    rep["plot"] = str(plot_allan(rep, plot))
+    print_file_report(rep)
+    if json_path is not None:
+        Path(json_path).write_text(json.dumps(rep, indent=2) + "\n")
+    return 0
+
+
+def run_allan(profile: str, hours: float, json_path: str | None, seed: int = 1, quiet: bool = False) -> int:
     if json_path is not None:
         try:
             Path(json_path).open("a").close()
         except OSError as e:
             raise AllanInputError(f"cannot write --json file {json_path!r}: {e.strerror or e}") from None
+    from tools.progress import ProgressBar, bar_enabled
+
     try:
-        rep = allan_report(profile, hours, seed)
+        with ProgressBar("simulating the IMU", hours * 3600.0, enabled=bar_enabled(quiet)) as bar:
+            rep = allan_report(profile, hours, seed, progress=bar.on_block if bar.enabled else None)
     except ValueError as e:
         raise AllanInputError(str(e)) from None
     except ImportError as e:
@@ -141,3 +238,18 @@ def run_allan(profile: str, hours: float, json_path: str | None, seed: int = 1) 
     if json_path is not None:
         Path(json_path).write_text(json.dumps(rep, indent=2) + "\n")
     return 0
+
+
+def cmd_allan(args) -> int:
+    """``kfsitl allan [FILE]``: a log's static stretch with FILE, else the simulated profile."""
+    if args.file is not None:
+        given = [f for f, v in (("--profile", args.profile), ("--hours", args.hours), ("--seed", args.seed))
+                 if v is not None]
+        if given:
+            raise AllanInputError(f"{given[0]} is for the simulated profile: not with FILE ({args.file})")
+        return run_allan_file(args.file, args.json, args.plot, args.from_s, args.to_s)
+    given = [f for f, v in (("--plot", args.plot), ("--from", args.from_s), ("--to", args.to_s)) if v is not None]
+    if given:
+        raise AllanInputError(f"{given[0]} is for a log: kfsitl allan FILE {given[0]} ...")
+    return run_allan(args.profile or "default", 2.0 if args.hours is None else args.hours, args.json,
+                     seed=1 if args.seed is None else args.seed, quiet=args.quiet)

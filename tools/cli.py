@@ -86,16 +86,30 @@ def _add_profile(sub, filters: dict) -> None:
 
 
 def _add_allan(sub) -> None:
-    al = sub.add_parser("allan", help="Allan deviation of a sensor profile's IMU on a static truth (no JSBSim)",
-                        description="Run the IMU model alone on a static truth, compute the Allan deviation with "
-                                    "allantools and print noise density and bias instability vs the profile.")
-    al.add_argument("--profile", default="default", metavar="NAME|FILE", help="sensor profile (default: default)")
+    al = sub.add_parser("allan", help="Allan deviation of a sensor profile's IMU (simulated) or of a real log's "
+                                      "static stretch",
+                        description="Without FILE: run the IMU model alone on a static truth, compute the Allan "
+                                    "deviation with allantools and print noise density and bias instability vs the "
+                                    "profile. With FILE (a PX4 .ulg, or a CSV with the header t_us,gyro_x,gyro_y,"
+                                    "gyro_z,accel_x,accel_y,accel_z: t_us in µs, gyro in rad/s, accel in m/s²): find "
+                                    "the log's longest static stretch (or take --from/--to) and print N, B and K per "
+                                    "axis, with the plot.")
+    al.add_argument("file", nargs="?", default=None, metavar="FILE",
+                    help="a PX4 ULog (.ulg) or an IMU CSV (see above); without it, the simulated profile")
+    al.add_argument("--profile", default=None, metavar="NAME|FILE", help="sensor profile (default: default)")
     from tools.allan_cli import hours_arg
 
-    al.add_argument("--hours", type=hours_arg, default=2.0, metavar="H",
+    al.add_argument("--hours", type=hours_arg, default=None, metavar="H",
                     help="simulated hours (default: 2; at most 24)")
-    al.add_argument("--seed", type=seed_arg, default=1, metavar="N", help="random seed (default: 1)")
+    al.add_argument("--seed", type=seed_arg, default=None, metavar="N", help="random seed (default: 1)")
     al.add_argument("--json", default=None, metavar="FILE", help="also write the figures and curves as JSON")
+    al.add_argument("--plot", default=None, metavar="FILE.png",
+                    help="FILE: where to write the Allan plot (default: next to --json, else runs/allan-<stem>.png)")
+    al.add_argument("--from", dest="from_s", type=float, default=None, metavar="S",
+                    help="FILE: start of the stretch, seconds after the first IMU sample (default: found)")
+    al.add_argument("--to", dest="to_s", type=float, default=None, metavar="S",
+                    help="FILE: end of the stretch, seconds after the first IMU sample (default: found)")
+    al.add_argument("--quiet", action="store_true", help="no progress bar (the report is still printed)")
 
 
 def _add_bench(sub) -> None:
@@ -196,10 +210,10 @@ def _dispatch(args) -> int:
     if args.cmd in ("allan", "bench"):
         check_out_file(args.json, "--json")
     if args.cmd == "allan":
-        from tools.allan_cli import AllanInputError, run_allan
+        from tools.allan_cli import AllanInputError, cmd_allan
 
         try:
-            return run_allan(args.profile, args.hours, args.json, seed=args.seed)
+            return cmd_allan(args)
         except AllanInputError as e:
             raise UsageError(str(e)) from None
     if args.cmd == "bench" and args.what == "sim":
