@@ -17,6 +17,7 @@ Every problem with the file is an :class:`AllanFileError` (a ``ValueError``) wit
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -85,7 +86,9 @@ def _read_csv(p: Path) -> ImuRecord:
             if missing:
                 raise AllanFileError(f"{p}: not an IMU CSV: the header needs {','.join(CSV_COLUMNS)} "
                                      f"(missing {', '.join(missing)}; got {','.join(header)[:80]!r})")
-            data = np.loadtxt(f, delimiter=",", ndmin=2, dtype=float)
+            with warnings.catch_warnings():     # "input contained no data": said below, in one line
+                warnings.simplefilter("ignore", UserWarning)
+                data = np.loadtxt(f, delimiter=",", ndmin=2, dtype=float)
     except UnicodeDecodeError:
         raise AllanFileError(f"{p}: not a text CSV (nor a .ulg ULog)") from None
     except ValueError as e:
