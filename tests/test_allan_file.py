@@ -105,7 +105,7 @@ def test_from_to_chooses_the_window(tmp_path, synthetic_report):
                "--json", str(tmp_path / "w.json"), timeout=300)
     assert r.returncode == 0, r.stderr
     rep = json.loads((tmp_path / "w.json").read_text())
-    assert rep["stretch_s"][0] == pytest.approx(100.0, abs=0.01) and rep["stretch_s"][1] == pytest.approx(300.0, abs=0.01)
+    assert rep["stretch_s"] == pytest.approx([100.0, 300.0], abs=0.01)
     assert not rep["stretch_auto"] and "chosen with --from/--to" in r.stdout
     assert (tmp_path / "p.png").is_file()
 
