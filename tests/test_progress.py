@@ -202,3 +202,21 @@ def test_replay_bar_on_a_terminal_and_none_when_piped(tmp_path):
                 and not s.startswith("  done in ")]
     assert summary(shown) == summary(s.replace(str(tmp_path / "p"), str(tmp_path / "t"))
                                      for s in r.stdout.splitlines())
+
+
+# ---- allan (the simulated profile: a bar per simulated chunk) ----
+
+@pytest.mark.timeout(300)
+def test_allan_bar_on_a_terminal_silent_when_quiet_or_piped():
+    rc, raw = on_a_terminal(["allan", "--hours", "0.1"])
+    text = raw.decode(errors="replace")
+    assert rc == 0, text
+    assert "simulating the IMU" in text and "/360.0 s" in text and re.search(r"RTF [0-9.]+×", text), text
+    assert "Allan deviation, profile default" in text
+    rc, raw = on_a_terminal(["allan", "--hours", "0.05", "--quiet"])
+    text = raw.decode(errors="replace")
+    assert rc == 0 and "\x1b" not in text and "simulating" not in text, text
+    assert text.startswith("Allan deviation, profile default"), text
+    r = kfsitl("allan", "--hours", "0.05", timeout=300)
+    assert r.returncode == 0 and "\x1b" not in r.stdout + r.stderr and "\r" not in r.stdout + r.stderr
+    assert r.stdout == text.replace("\r\n", "\n")           # the report is the same with or without the bar
