@@ -220,3 +220,17 @@ def test_allan_bar_on_a_terminal_silent_when_quiet_or_piped():
     r = kfsitl("allan", "--hours", "0.05", timeout=300)
     assert r.returncode == 0 and "\x1b" not in r.stdout + r.stderr and "\r" not in r.stdout + r.stderr
     assert r.stdout == text.replace("\r\n", "\n")           # the report is the same with or without the bar
+
+
+# ---- bench (a bar per measured repetition) ----
+
+@pytest.mark.timeout(300)
+def test_bench_sim_bar_per_repetition_and_none_when_piped():
+    rc, raw = on_a_terminal(["bench", "sim", "--quick"])
+    text = raw.decode(errors="replace")
+    assert rc == 0, text
+    assert "bench sim" in text and "3/3 repetitions" in text and re.search(r"RTF [0-9.]+×", text), text
+    assert "plant + sensors (c172x):" in text
+    r = kfsitl("bench", "sim", "--quick", timeout=300)
+    assert r.returncode == 0 and "\x1b" not in r.stdout + r.stderr and "\r" not in r.stdout + r.stderr
+    assert "repetitions" not in r.stdout and "plant + sensors (c172x):" in r.stdout

@@ -32,8 +32,14 @@ def _cpu(fn) -> tuple[float, object]:
     return time.process_time() - c0, out
 
 
-def bench_filters(duration_s: float, seed: int = 1) -> dict:
-    """CPU seconds: one ESKF run, five full runs, and one task of five filters on a shared plant."""
+def _no_progress(n_runs: int, duration_s: float) -> None:
+    pass
+
+
+def bench_filters(duration_s: float, seed: int = 1, progress=_no_progress) -> dict:
+    """CPU seconds: one ESKF run, five full runs, and one task of five filters on a shared plant.
+
+    ``progress(n_runs, duration_s)`` is told each measured step's runs as it ends (tools/progress.py's bar)."""
     from hil.run import RunConfig, run
     from tools.campaign_spec import expand, spec_from_flags
     from tools.campaign_task import run_task
@@ -46,11 +52,14 @@ def bench_filters(duration_s: float, seed: int = 1) -> dict:
     sc = spec.scenarios[0].scenario
 
     def direct(f):
-        return run(RunConfig(scenario=sc, filter=f, seed=seed, duration_s=duration_s, mavlink_out=None,
-                             quiet=True, plant="inline"))
+        res = run(RunConfig(scenario=sc, filter=f, seed=seed, duration_s=duration_s, mavlink_out=None,
+                            quiet=True, plant="inline"))
+        progress(1, duration_s)
+        return res
     full = {f: _cpu(lambda f=f: direct(f))[0] for f in FIVE}
     task = expand(spec, "bench")[0]
     shared_s, results = _cpu(lambda: run_task(task))
+    progress(len(FIVE), duration_s)
     failed = [r["row"]["error"] for r in results if not r["row"]["ok"]]
     if failed:
         raise RuntimeError(f"bench campaign: a run failed: {failed[0]}")
@@ -63,7 +72,7 @@ def bench_filters(duration_s: float, seed: int = 1) -> dict:
             "target_ratio": 3.2}
 
 
-def bench_workers(duration_s: float, seeds: str) -> dict:
+def bench_workers(duration_s: float, seeds: str, progress=_no_progress) -> dict:
     from tools.campaign import run_campaign
     from tools.campaign_spec import spec_from_flags
 
@@ -75,6 +84,7 @@ def bench_workers(duration_s: float, seeds: str) -> dict:
             w0 = time.perf_counter()
             doc = run_campaign(spec, Path(tmp), workers=k, quiet=True)
             wall = time.perf_counter() - w0
+        progress(doc["runs"], duration_s)
         t = doc["totals"]
         rw = t["runs_wall_s"]
         out[f"workers_{k}"] = {"wall_s": wall, "runs_wall_s": rw, "runs_cpu_s": t["runs_cpu_s"], "runs": doc["runs"],
@@ -92,14 +102,24 @@ def bench_workers(duration_s: float, seeds: str) -> dict:
 
 
 def run_bench_campaign(json_path: str | None, quick: bool = False) -> int:
-    dur = 10.0 if quick else 60.0
-    f = bench_filters(dur)
+    from tools.progress import ProgressBar, bar_enabled
+
+    dur, w_dur, seeds, n_seeds = (10.0, 10.0, "1-4", 4) if quick else (60.0, 30.0, "1-8", 8)
+    with ProgressBar("bench campaign", 2 * len(FIVE) + 2 * n_seeds, enabled=bar_enabled(False), unit="runs") as bar:
+        done = {"runs": 0, "sim_s": 0.0}
+
+        def progress(n_runs: int, duration_s: float) -> None:
+            done["runs"] += n_runs
+            done["sim_s"] += n_runs * duration_s
+            bar.update(done["runs"], sim_s=done["sim_s"])
+        progress(0, 0.0)
+        f = bench_filters(dur, progress=progress)
+        w = bench_workers(w_dur, seeds, progress=progress)
     print(f"five filters on one (cruise, seed 1), {dur:g} s, CPU s: one ESKF run {f['eskf_run_cpu_s']:.2f}; "
           f"five full runs {f['five_full_runs_cpu_s']:.2f} ({f['ratio_full_vs_one_eskf']:.2f}×); "
           f"shared plant {f['five_filters_shared_plant_cpu_s']:.2f} ({f['ratio_shared_vs_one_eskf']:.2f}×, "
           f"target ≤ {f['target_ratio']}×)")
     print("  per filter (shared plant): " + ", ".join(f"{k} {v:.2f}" for k, v in f["per_filter_cpu_s_shared"].items()))
-    w = bench_workers(10.0 if quick else 30.0, "1-4" if quick else "1-8")
     for k in (1, 2):
         r = w[f"workers_{k}"]
         print(f"{k} worker{'s' if k > 1 else ''}: {r['runs']} runs in {r['runs_wall_s']:.1f} s wall from the first "

@@ -19,11 +19,13 @@ CASES = (("eskf", "pyulog_sample_auavx21_2016.ulg"), ("eskf", "sitl_pyulog_px4_e
 TARGET_X = 50.0
 
 
-def bench_replay(quick: bool = False) -> list[dict]:
+def bench_replay(quick: bool = False, progress=None) -> list[dict]:
+    """The cases; ``progress`` (a tools.progress.ProgressBar, optional) is updated after each timed replay."""
     from replay.run import ReplayOptions, replay
     from replay.ulog_reader import read_log
 
     out = []
+    done, log_s = 0, 0.0
     for flt, name in CASES[:2] if quick else CASES:
         path = ULOG / name
         if not path.is_file():
@@ -36,6 +38,9 @@ def bench_replay(quick: bool = False) -> list[dict]:
             r = replay(log, opts)
             xs.append(r.log_s / r.cpu_s)
             cpu.append(r.cpu_s)
+            done, log_s = done + 1, log_s + r.log_s
+            if progress is not None:
+                progress.update(done, sim_s=log_s)
         out.append({"case": f"{flt}:{name}", "log_s": float(r.log_s), "cpu_s": statistics.median(cpu),
                     "x_log_time": float(statistics.median(xs)), "imu_rate_hz": float(log.imu.rate_hz()),
                     "target_x": TARGET_X,
@@ -44,7 +49,12 @@ def bench_replay(quick: bool = False) -> list[dict]:
 
 
 def run_bench_replay(json_path: str | None, quick: bool = False) -> int:
-    cases = bench_replay(quick=quick)
+    from tools.progress import ProgressBar, bar_enabled
+
+    n = 2 if quick else 3 * len(CASES)
+    with ProgressBar("bench replay", n, enabled=bar_enabled(False), unit="replays") as bar:
+        bar.update(0, sim_s=0.0)
+        cases = bench_replay(quick=quick, progress=bar)
     print(f"{'case':48s} {'log s':>7s} {'CPU s':>7s} {'× log time':>11s}  (target ≥ {TARGET_X:.0f}×, telemetry off)")
     for c in cases:
         if "skipped" in c:

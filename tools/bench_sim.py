@@ -75,8 +75,10 @@ def _time_blocks(plant, suite, n_blocks: int) -> float:
     return (_clock_ns() - t0) / (n_blocks * BLOCK) / 1e3
 
 
-def bench_sim(quick: bool = False) -> list[dict]:
-    """The cases (see the module docstring); ``quick`` runs fewer, shorter repeats (smoke test)."""
+def bench_sim(quick: bool = False, progress=lambda done, total, sim_s: None) -> list[dict]:
+    """The cases (see the module docstring); ``quick`` runs fewer, shorter repeats (smoke test).
+
+    ``progress(done, total, sim_s)``: repetitions measured and the ticks they simulated (s), after each."""
     repeats, n_blocks = (3, 1) if quick else (7, 3)
     # separate plant instances per case: the bare case steps its FDM behind the plant's back
     bare = {v: _plant(v) for v in ("c172x", "F450")}
@@ -87,12 +89,13 @@ def bench_sim(quick: bool = False) -> list[dict]:
         _time_blocks(p, s, 1)
     _time_blocks(plant_only, None, 1)
     samples = {k: [] for k in ("bare_c172x", "bare_f450", "plant", "sensors_c172x", "sensors_f450")}
-    for _ in range(repeats):
+    for i in range(repeats):
         samples["bare_c172x"].append(_time_bare(bare["c172x"], n_blocks * BLOCK))
         samples["plant"].append(_time_blocks(plant_only, None, n_blocks))
         samples["sensors_c172x"].append(_time_blocks(*with_sensors["c172x"], n_blocks))
         samples["bare_f450"].append(_time_bare(bare["F450"], n_blocks * BLOCK))
         samples["sensors_f450"].append(_time_blocks(*with_sensors["F450"], n_blocks))
+        progress(i + 1, repeats, (i + 1) * 5 * n_blocks * BLOCK * 1e-3)   # per repetition: 5 cases of n_blocks s
     med = {k: float(np.median(v)) for k, v in samples.items()}
 
     cases = []
@@ -122,7 +125,11 @@ def print_sim_table(cases: list[dict]) -> None:
 
 
 def run_bench_sim(json_path: str | None, quick: bool = False) -> int:
-    cases = bench_sim(quick=quick)
+    from tools.progress import ProgressBar, bar_enabled
+
+    with ProgressBar("bench sim", 3 if quick else 7, enabled=bar_enabled(False), unit="repetitions") as bar:
+        bar.update(0, sim_s=0.0)
+        cases = bench_sim(quick=quick, progress=lambda done, total, sim_s: bar.update(done, sim_s=sim_s))
     print_sim_table(cases)
     if json_path:
         Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")

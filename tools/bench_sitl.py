@@ -14,6 +14,8 @@ leaves out the time spent waiting for a core, which is not the bench's cost).
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import tempfile
 from pathlib import Path
@@ -26,7 +28,9 @@ CASES = (("default", []), ("hil", ["--links", "hil"]))
 
 def _one(name: str, extra: list[str], duration_s: float, scenario: str) -> dict:
     with tempfile.TemporaryDirectory(prefix=f"kfsitl-bench-{name}-") as d:
-        rc = run_command(["--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet", *extra])
+        with contextlib.redirect_stdout(io.StringIO()):     # the run's own summary is not the bench's output
+            rc = run_command(["--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet",
+                              *extra])
         if rc == EXIT_INTERRUPTED:          # Ctrl-C ended the run early: its figures are not the bench's
             raise KeyboardInterrupt
         if rc != 0:
@@ -41,15 +45,24 @@ def _one(name: str, extra: list[str], duration_s: float, scenario: str) -> dict:
 
 
 def run_bench_sitl(json_path: str | None, quick: bool = False, scenario: str = "cruise") -> int:
+    from tools.progress import ProgressBar, bar_enabled
+
     duration_s = 10.0 if quick else 60.0
     cases = []
-    for name, extra in CASES:
-        c = _one(name, extra, duration_s, scenario)
-        cases.append(c)
-        top = sorted(c["layers_pct"].items(), key=lambda kv: -kv[1])[:6]
-        print(f"{name:8s} {c['duration_s']:5.0f} s simulated in {c['loop_wall_s']:6.2f} s: "
-              f"real-time factor {c['realtime_factor']:6.1f}× (on CPU time {c['realtime_factor_cpu']:6.1f}×)   "
-              + ", ".join(f"{k} {v:.0f}%" for k, v in top), flush=True)
+    with ProgressBar("bench sitl", len(CASES), enabled=bar_enabled(False), unit="runs") as bar:
+        bar.update(0, sim_s=0.0)
+        for name, extra in CASES:
+            c = _one(name, extra, duration_s, scenario)
+            cases.append(c)
+            bar.update(len(cases), sim_s=len(cases) * duration_s)
+            _print_case(name, c)
     if json_path:
         Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
     return 0
+
+
+def _print_case(name: str, c: dict) -> None:
+    top = sorted(c["layers_pct"].items(), key=lambda kv: -kv[1])[:6]
+    print(f"{name:8s} {c['duration_s']:5.0f} s simulated in {c['loop_wall_s']:6.2f} s: "
+          f"real-time factor {c['realtime_factor']:6.1f}× (on CPU time {c['realtime_factor_cpu']:6.1f}×)   "
+          + ", ".join(f"{k} {v:.0f}%" for k, v in top), flush=True)

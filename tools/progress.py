@@ -106,9 +106,12 @@ class ProgressBar:
             from rich.console import Console
             from rich.progress import BarColumn, Progress, TextColumn
 
-            self._live = Progress(TextColumn(self.label), BarColumn(), _StatusColumn(self),
-                                  console=Console(file=sys.stdout), transient=True,
-                                  refresh_per_second=REFRESH_PER_S)
+            # what the command prints while the bar is up goes above it, as printed: no wrapping, markup or
+            # highlighting; stderr only when it is the terminal too (else it stays where the user sent it)
+            console = Console(file=sys.stdout, soft_wrap=True, markup=False, emoji=False, highlight=False)
+            self._live = Progress(TextColumn(self.label), BarColumn(), _StatusColumn(self), console=console,
+                                  transient=True, refresh_per_second=REFRESH_PER_S, redirect_stdout=True,
+                                  redirect_stderr=bar_enabled(False, sys.stderr))
             self._task = self._live.add_task(self.label, total=max(self.total, 1e-9))
             self._live.start()
         return self
