@@ -21,7 +21,7 @@ import os
 import sys
 import time
 
-REFRESH_PER_S = 4.0
+REFRESH_PER_S = 2.0          # one refresh costs ~0.7 ms of CPU (rich): 0.14 % of a core at 2 Hz
 
 
 def bar_enabled(quiet: bool, stream=None) -> bool:
