@@ -41,8 +41,14 @@ class _Progress:
 
         self.done, self.failed, self.total, self.sim_s = done, 0, total, 0.0
         self._bar = ProgressBar("campaign", total, enabled=enabled, unit="runs")
+
+    def __enter__(self) -> _Progress:
         self._bar.__enter__()
-        self._bar.update(done, sim_s=0.0, note=self._note())
+        self._bar.update(self.done, sim_s=0.0, note=self._note())
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._bar.__exit__(*exc)
 
     def _note(self) -> str:
         return f"{self.done} done, {self.failed} failed, {self.total - self.done - self.failed} remaining"
@@ -52,9 +58,6 @@ class _Progress:
         self.failed += not ok
         self.sim_s += sim_s
         self._bar.update(self.done + self.failed, sim_s=self.sim_s, note=self._note())
-
-    def close(self) -> None:
-        self._bar.__exit__(None, None, None)
 
 
 def _client(workers: int | None, scheduler: str | None):
@@ -162,12 +165,9 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
             if client is None:
                 _warm_local(spec, quiet)
                 client, cluster = _client(workers, None)
-            progress = _Progress(total, skipped, enabled=bar_enabled(quiet))
             t_runs = time.perf_counter()
-            try:
+            with _Progress(total, skipped, enabled=bar_enabled(quiet)) as progress:
                 _submit_and_collect(client, todo, store, progress)
-            finally:
-                progress.close()
             runs_wall_s = time.perf_counter() - t_runs
     finally:
         if client is not None:

@@ -109,7 +109,7 @@ class ProgressBar:
             # what the command prints while the bar is up goes above it, as printed: no wrapping, markup or
             # highlighting; stderr only when it is the terminal too (else it stays where the user sent it)
             console = Console(file=sys.stdout, soft_wrap=True, markup=False, emoji=False, highlight=False)
-            self._live = Progress(TextColumn(self.label), BarColumn(), _StatusColumn(self), console=console,
+            self._live = Progress(TextColumn(self.label), BarColumn(), _status_column(self), console=console,
                                   transient=True, refresh_per_second=REFRESH_PER_S, redirect_stdout=True,
                                   redirect_stderr=bar_enabled(False, sys.stderr))
             self._task = self._live.add_task(self.label, total=max(self.total, 1e-9))
@@ -149,22 +149,13 @@ class ProgressBar:
                            self.note)
 
 
-def _status_column_class():
+def _status_column(bar: ProgressBar):
+    """A rich column that shows ``bar.text()`` (rich imported here: a silent command never loads it)."""
     from rich.progress import ProgressColumn
     from rich.text import Text
 
     class StatusColumn(ProgressColumn):
-        """Renders the bar's own status text (done / total, ETA, RTF), computed by :mod:`tools.progress`."""
-
-        def __init__(self, bar: ProgressBar):
-            super().__init__()
-            self._bar = bar
-
         def render(self, task) -> Text:
-            return Text(self._bar.text())
+            return Text(bar.text())
 
-    return StatusColumn
-
-
-def _StatusColumn(bar: ProgressBar):
-    return _status_column_class()(bar)
+    return StatusColumn()
