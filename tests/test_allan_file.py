@@ -160,6 +160,8 @@ def test_bad_files_are_one_line_and_exit_2(tmp_path, make, needle):
 @pytest.mark.parametrize("args,needle", [
     (["--hours", "1"], "--hours is for the simulated profile"),
     (["--from", "5", "--to", "2"], "must be after --from"),
+    (["--to", "nan"], "--to: must be >= 0 s"),
+    (["--from", "600", "--to", "602"], "at least 4 s"),
 ])
 def test_flag_mistakes_with_a_file(tmp_path, synthetic_report, args, needle):
     _, _, d = synthetic_report
@@ -170,3 +172,23 @@ def test_flag_mistakes_with_a_file(tmp_path, synthetic_report, args, needle):
 def test_log_flags_without_a_file_are_an_error():
     r = kfsitl("allan", "--plot", "x.png", timeout=120)
     assert r.returncode == 2 and "--plot is for a log" in r.stderr, r.stderr
+
+
+def test_a_slow_tilt_ends_the_stretch():
+    """30 s still, then a tilt at 0.005 rad/s (0.3°/s: the norms stay put and each 1 s step is ~0.05 m/s²), then
+    the tilted board still again for 10 s: the stretch ends a few seconds into the tilt (the drift from its
+    start ends it), not at 70 s."""
+    from tools.allan_log import ACCEL_DRIFT_MAX_MPS2, ImuRecord, static_stretch
+
+    rng = np.random.default_rng(3)
+    n = int(70 * RATE_HZ)
+    t_s = np.arange(n) / RATE_HZ
+    tilt = np.clip(t_s - 30.0, 0.0, 30.0) * 0.005            # rad about x
+    gyro = 1e-3 * rng.standard_normal((n, 3))
+    gyro[:, 0] += np.where((t_s >= 30.0) & (t_s < 60.0), 0.005, 0.0)
+    accel = np.column_stack([np.zeros(n), G0 * np.sin(tilt), -G0 * np.cos(tilt)]) + 0.02 * rng.standard_normal((n, 3))
+    rec = ImuRecord("tilt", "csv", (t_s * 1e6).astype(np.int64), gyro, accel)
+    i0, i1 = static_stretch(rec)
+    # the tilt reaches the drift limit (≈ 1.2°) about 4 s after it starts; blocks are 1 s
+    t_limit = 30.0 + ACCEL_DRIFT_MAX_MPS2 / (G0 * 0.005)
+    assert t_s[i0] == 0.0 and 29.0 <= t_s[i1 - 1] <= t_limit + 1.0, (t_s[i0], t_s[i1 - 1], t_limit)

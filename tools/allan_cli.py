@@ -50,6 +50,19 @@ def hours_arg(s: str) -> float:
     return v
 
 
+def seconds_arg(s: str) -> float:
+    """argparse type for ``allan FILE --from/--to``: seconds after the first IMU sample, finite and >= 0."""
+    import argparse
+
+    try:
+        v = float(s)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {s!r}") from None
+    if not (math.isfinite(v) and v >= 0.0):
+        raise argparse.ArgumentTypeError(f"must be >= 0 s, got {s!r}")
+    return v
+
+
 def _rel(measured: float, profile: float) -> str:
     return f"{(measured / profile - 1.0) * 100.0:+6.1f} %" if profile > 0 else "     n/a"
 

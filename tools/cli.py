@@ -97,7 +97,7 @@ def _add_allan(sub) -> None:
     al.add_argument("file", nargs="?", default=None, metavar="FILE",
                     help="a PX4 ULog (.ulg) or an IMU CSV (see above); without it, the simulated profile")
     al.add_argument("--profile", default=None, metavar="NAME|FILE", help="sensor profile (default: default)")
-    from tools.allan_cli import hours_arg
+    from tools.allan_cli import hours_arg, seconds_arg
 
     al.add_argument("--hours", type=hours_arg, default=None, metavar="H",
                     help="simulated hours (default: 2; at most 24)")
@@ -105,9 +105,9 @@ def _add_allan(sub) -> None:
     al.add_argument("--json", default=None, metavar="FILE", help="also write the figures and curves as JSON")
     al.add_argument("--plot", default=None, metavar="FILE.png",
                     help="FILE: where to write the Allan plot (default: next to --json, else runs/allan-<stem>.png)")
-    al.add_argument("--from", dest="from_s", type=float, default=None, metavar="S",
+    al.add_argument("--from", dest="from_s", type=seconds_arg, default=None, metavar="S",
                     help="FILE: start of the stretch, seconds after the first IMU sample (default: found)")
-    al.add_argument("--to", dest="to_s", type=float, default=None, metavar="S",
+    al.add_argument("--to", dest="to_s", type=seconds_arg, default=None, metavar="S",
                     help="FILE: end of the stretch, seconds after the first IMU sample (default: found)")
     al.add_argument("--quiet", action="store_true", help="no progress bar (the report is still printed)")
 
