@@ -1,10 +1,10 @@
 """``kfsitl allan FILE`` (issue 16): the Allan deviation of a real log's static stretch, N/B/K per axis.
 
 A synthetic CSV with a known white-noise density N and rate random walk K (and a motion segment before and
-after the still part) must give N and K back: the tolerances below are from the Monte Carlo spread of the
-estimator, measured over 20 seeds of this very record (600 s at 200 Hz): N −0.15 % ± 0.27 % (worst 0.7 %),
-K −3.9 % ± 10 % (worst 21 %). The test takes one fixed seed and allows N ± 2 % (> 7 σ) and K ± 35 % (3.5 σ:
-a fluke of that size has a probability under 1e-3, and the seed is fixed, so the test is deterministic).
+after the still part) must give N and K back. The tolerances are from the Monte Carlo spread of the whole
+pipeline (static stretch, then the fit) on this very record (600 s still at 200 Hz), measured over 20 seeds
+× 6 axes = 120 estimates: N −0.15 % ± 0.32 % (worst 1.04 %), K −2.6 % ± 5.8 % (worst 18 %). The test takes
+one fixed seed (deterministic) and allows N ± 2 % (6 σ) and K ± 25 % (4.3 σ, above the worst of 120).
 """
 
 from __future__ import annotations
@@ -22,8 +22,8 @@ pytest.importorskip("allantools", reason="allantools computes the Allan deviatio
 RATE_HZ = 200.0
 STILL_S = 600.0
 MOVE_S = 20.0
-GYRO_N, GYRO_K = 1e-3, 5e-4          # rad/s/√Hz, rad/s/√s
-ACCEL_N, ACCEL_K = 4e-3, 2e-3        # m/s²/√Hz, m/s²/√s
+GYRO_N, GYRO_K = 2e-4, 5e-4          # rad/s/√Hz, rad/s/√s: the valley at √3 N/K = 0.7 s, 1.6 decades below T/20
+ACCEL_N, ACCEL_K = 1e-3, 2e-3        # m/s²/√Hz, m/s²/√s: the valley at 0.87 s
 DEG = math.pi / 180.0
 G0 = 9.80665
 
@@ -82,7 +82,7 @@ def test_noise_density_and_random_walk_come_back(synthetic_report):
                                           ("accel", ACCEL_N * 1e6 / G0, ACCEL_K, 1.0)):
         for row in rep[sensor]:
             assert row["N"] == pytest.approx(n_true * n_unit, rel=0.02), (sensor, row["axis"], row["N"], n_true)
-            assert row["K"] is not None and row["K"] == pytest.approx(k_true, rel=0.35), \
+            assert row["K"] is not None and row["K"] == pytest.approx(k_true, rel=0.25), \
                 (sensor, row["axis"], row["K"], k_true)
             # white + random walk, no flicker: B is the valley floor σ_min/0.664 with σ²_min = 2 N K/√3
             valley = math.sqrt(2.0 * n_true * k_true * (1e6 / G0 if sensor == "accel" else 1.0) / math.sqrt(3.0))

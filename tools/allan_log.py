@@ -9,9 +9,10 @@ gyro in rad/s, accel in m/s², body axes). It returns an :class:`ImuRecord`.
 in each block the spread of the gyro norm and of the accelerometer norm stays under ``GYRO_NORM_STD_MAX_RPS``
 and ``ACCEL_NORM_STD_MAX_MPS2``, no sample gap exceeds ``GAP_FACTOR`` × the median interval, and from one block
 to the next the mean gyro and accelerometer vectors move by less than ``GYRO_STEP_MAX_RPS`` and
-``ACCEL_STEP_MAX_MPS2``, and from the stretch's first block by less than ``GYRO_DRIFT_MAX_RPS`` and
+``ACCEL_STEP_MAX_MPS2``, and the mean accelerometer vector from the stretch's first block's by less than
 ``ACCEL_DRIFT_MAX_MPS2`` (a slow tilt keeps the norms and every step small, but turns gravity in the body
-axes; a slow turn about the vertical is indistinguishable from a gyro bias and harms no axis's Allan curve).
+axes). The gyro's mean may drift (its bias does, with temperature); a slow turn about the vertical is
+indistinguishable from a gyro bias and harms no axis's Allan curve.
 A stretch shorter than ``MIN_STATIC_S`` is no stretch.
 
 Every problem with the file is an :class:`AllanFileError` (a ``ValueError``) with one line.
@@ -31,8 +32,7 @@ GYRO_NORM_STD_MAX_RPS = 0.05        # hand-held motion is ≥ 0.2 rad/s; a still
 ACCEL_NORM_STD_MAX_MPS2 = 0.3
 GYRO_STEP_MAX_RPS = 0.02
 ACCEL_STEP_MAX_MPS2 = 0.15          # ≈ 0.9° of tilt between two 1 s blocks
-GYRO_DRIFT_MAX_RPS = 0.02          # from the stretch's first block: a slow turn keeps every step small
-ACCEL_DRIFT_MAX_MPS2 = 0.2          # ≈ 1.2° of tilt
+ACCEL_DRIFT_MAX_MPS2 = 0.2          # from the stretch's first block (≈ 1.2° of tilt): a slow tilt's steps are small
 GAP_FACTOR = 10.0                   # a dropout; SITL logs jitter by up to ~7 intervals
 MIN_STATIC_S = 4.0
 MIN_SAMPLES = 50
@@ -154,7 +154,6 @@ def static_stretch(rec: ImuRecord) -> tuple[int, int]:
         joins = (b < n_blocks and st["still"][b] and start is not None
                  and np.linalg.norm(st["g_mean"][b] - st["g_mean"][b - 1]) <= GYRO_STEP_MAX_RPS
                  and np.linalg.norm(st["a_mean"][b] - st["a_mean"][b - 1]) <= ACCEL_STEP_MAX_MPS2
-                 and np.linalg.norm(st["g_mean"][b] - st["g_mean"][start]) <= GYRO_DRIFT_MAX_RPS
                  and np.linalg.norm(st["a_mean"][b] - st["a_mean"][start]) <= ACCEL_DRIFT_MAX_MPS2)
         if joins:
             continue
