@@ -173,8 +173,8 @@ def file_report(path: str, from_s: float | None = None, to_s: float | None = Non
                          "taus_s": [float(t) for t in r["taus_s"]], "adev": [float(v) for v in r["adev"]]})
         out[sensor] = rows
     if rec.source.startswith("ULog"):
-        out["notes"].append("a ULog holds the IMU after PX4's onboard low-pass filters: the curve is flattened at "
-                            "the shortest τ (a few samples), which the whole-curve fit of N weighs little")
+        out["notes"].append("a ULog holds the IMU after PX4's onboard low-pass filters: at the shortest τ (a few "
+                            "samples) the curve lies under the white-noise line, so N can read low")
     if any(r["K"] is None for s in ("gyro", "accel") for r in out[s]):
         out["notes"].append(f"K n/r: not resolved, the Allan curve does not rise by τ = T/20 "
                             f"({seg_s / 20:.1f} s): a longer static stretch is needed to see the rate random walk")
