@@ -103,6 +103,7 @@ def test_formatting():
     assert status_text(8.0, 20.0, "s", 2.0, 8.0, 8.0) == "8.0/20.0 s  ETA 0:03  RTF 4×"
     assert status_text(2, 5, "runs", 10.0, 2, 40.0, note="2 done, 0 failed") == \
         "2/5 runs  2 done, 0 failed  ETA 0:15  RTF 4×"
+    assert status_text(3, 10, "cases", 6.0, 3, None) == "3/10 cases  ETA 0:14"     # nothing simulated: no RTF
 
 
 def test_bar_enabled_decision(monkeypatch):
@@ -234,3 +235,7 @@ def test_bench_sim_bar_per_repetition_and_none_when_piped():
     r = kfsitl("bench", "sim", "--quick", timeout=300)
     assert r.returncode == 0 and "\x1b" not in r.stdout + r.stderr and "\r" not in r.stdout + r.stderr
     assert "repetitions" not in r.stdout and "plant + sensors (c172x):" in r.stdout
+    rc, raw = on_a_terminal(["bench", "kernels", "--quick"])
+    text = raw.decode(errors="replace")
+    assert rc == 0 and "bench kernels" in text and "10/10 cases" in text and "RTF" not in text, text
+    assert "eskf22_gnss_pos_update" in text

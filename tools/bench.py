@@ -90,7 +90,11 @@ class NumpyEskf15:
         self.P = F @ self.P @ F.T + self.Q
 
 
-def bench_kernels(quick: bool = False) -> list[dict]:
+N_KERNEL_CASES = 10      # what bench_kernels measures (its progress bar's total)
+
+
+def bench_kernels(quick: bool = False, progress=lambda n_done: None) -> list[dict]:
+    """The cases; ``progress(n_done)`` is told the number of cases measured after each."""
     from filterpy.kalman import KalmanFilter
 
     from estimator.core.status import MEAS_GNSS_POS
@@ -106,6 +110,7 @@ def bench_kernels(quick: bool = False) -> list[dict]:
     def case(name, mode, states, us, baseline=None, baseline_us=None):
         cases.append({"name": name, "mode": mode, "states": states, "us_per_step": us, "baseline": baseline,
                       "baseline_us": baseline_us, "ratio": (baseline_us / us) if baseline_us else None})
+        progress(len(cases))
 
     # ---- peers ----
     npk = NumpyEskf15(dt)
@@ -152,7 +157,9 @@ def bench_kernels(quick: bool = False) -> list[dict]:
             case("eskf22_gnss_pos_update", "per_call", 22, uus, "filterpy.KalmanFilter.update (z=3, Joseph)",
                  filterpy_upd_us)
     cases += bench_inekf(n_calls)
+    progress(len(cases))
     cases += bench_mekf(n_calls)
+    progress(len(cases))
     return cases
 
 
@@ -237,7 +244,11 @@ def print_table(cases: list[dict]) -> None:
 def run_bench(what: str, json_path: str | None, quick: bool = False) -> int:
     if what != "kernels":
         raise ValueError(f"unknown benchmark {what!r} (known: kernels)")
-    cases = bench_kernels(quick=quick)
+    from tools.progress import ProgressBar, bar_enabled
+
+    with ProgressBar("bench kernels", N_KERNEL_CASES, enabled=bar_enabled(False), unit="cases", rtf=False) as bar:
+        bar.update(0)
+        cases = bench_kernels(quick=quick, progress=bar.update)
     print_table(cases)
     if json_path:
         Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")

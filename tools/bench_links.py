@@ -222,10 +222,16 @@ def _zenoh_cases(n: int) -> list[dict]:
                   _median_us(floor, n), raw.size)]
 
 
-def bench_links(quick: bool = False) -> list[dict]:
+def bench_links(quick: bool = False, progress=lambda n_done: None) -> list[dict]:
+    """The cases; ``progress(n_done)`` is told the number of link families (DroneCAN, MAVLink, zenoh) measured."""
     n = 300 if quick else 5000
     n_ref = 50 if quick else 500
-    return _dronecan_cases(n, n_ref) + _mavlink_cases(n) + _zenoh_cases(n)
+    cases = []
+    for i, family in enumerate((lambda: _dronecan_cases(n, n_ref), lambda: _mavlink_cases(n),
+                                lambda: _zenoh_cases(n))):
+        cases += family()
+        progress(i + 1)
+    return cases
 
 
 def print_table(cases: list[dict]) -> None:
@@ -237,7 +243,11 @@ def print_table(cases: list[dict]) -> None:
 
 
 def run_bench_links(json_path: str | None, quick: bool = False) -> int:
-    cases = bench_links(quick=quick)
+    from tools.progress import ProgressBar, bar_enabled
+
+    with ProgressBar("bench links", 3, enabled=bar_enabled(False), unit="link families", rtf=False) as bar:
+        bar.update(0)
+        cases = bench_links(quick=quick, progress=bar.update)
     print_table(cases)
     if json_path:
         Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")

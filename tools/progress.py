@@ -71,17 +71,20 @@ def format_done(done: float, total: float, unit: str) -> str:
     return f"{done:.0f}/{total:.0f} {unit}"
 
 
-def status_text(done: float, total: float, unit: str, wall_s: float, rate_done: float, rate_sim_s: float,
+def status_text(done: float, total: float, unit: str, wall_s: float, rate_done: float, rate_sim_s: float | None,
                 note: str = "") -> str:
     """The text beside the bar: done / total, a note, the ETA and the RTF.
 
     ``rate_done`` units and ``rate_sim_s`` simulated seconds were done in the last ``wall_s`` wall seconds (since
-    the bar's first report): the ETA and the RTF are those mean rates.
+    the bar's first report): the ETA and the RTF are those mean rates. ``rate_sim_s`` None: work that simulates
+    nothing (a kernel benchmark), no RTF.
     """
     parts = [format_done(done, total, unit)]
     if note:
         parts.append(note)
-    parts += [format_eta(eta_s(total - done, rate_done, wall_s)), format_rtf(realtime_factor(rate_sim_s, wall_s))]
+    parts.append(format_eta(eta_s(total - done, rate_done, wall_s)))
+    if rate_sim_s is not None:
+        parts.append(format_rtf(realtime_factor(rate_sim_s, wall_s)))
     return "  ".join(parts)
 
 
@@ -89,11 +92,12 @@ class ProgressBar:
     """A transient bar for ``total`` units of work (``unit`` "s": simulated seconds; else a count, e.g. "runs").
 
     ``update(done, sim_s=None, note=None)``: ``done`` units so far (absolute), ``sim_s`` simulated seconds so
-    far (default ``done`` when the unit is seconds, else 0: no RTF). ``enabled`` False: every call is a no-op.
+    far (default ``done`` when the unit is seconds, else 0). ``rtf`` False: work that simulates nothing, no RTF
+    shown. ``enabled`` False: every call is a no-op.
     """
 
-    def __init__(self, label: str, total: float, enabled: bool, unit: str = "s"):
-        self.label, self.total, self.unit, self.enabled = label, float(total), unit, enabled
+    def __init__(self, label: str, total: float, enabled: bool, unit: str = "s", rtf: bool = True):
+        self.label, self.total, self.unit, self.enabled, self.rtf = label, float(total), unit, enabled, rtf
         self._live = None
         self._t0 = None               # wall clock and amounts at the first update
         self._done0 = self._sim0 = 0.0
@@ -145,8 +149,8 @@ class ProgressBar:
     def text(self) -> str:
         """The status text as it stands (what the bar shows beside itself)."""
         wall = time.perf_counter() - self._t0 if self._t0 is not None else 0.0
-        return status_text(self.done, self.total, self.unit, wall, self.done - self._done0, self.sim_s - self._sim0,
-                           self.note)
+        return status_text(self.done, self.total, self.unit, wall, self.done - self._done0,
+                           self.sim_s - self._sim0 if self.rtf else None, self.note)
 
 
 def _status_column(bar: ProgressBar):
