@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from estimator.core.params import MEKF_PARAM_NAMES, MPRM, PARAM_NAMES, PRM
+from links.atomic_file import write_text
 
 MAV_PARAM_TYPE_REAL32 = 9
 NAME_MAX = 16
@@ -223,4 +224,4 @@ def write_param_file(path: str | Path, values: dict[str, float], system_id: int 
     lines = ["# kfsitl estimator parameters (QGroundControl format)",
              "# Vehicle-Id Component-Id Name Value Type"]
     lines += [f"{system_id}\t{component_id}\t{n}\t{v!r}\t{MAV_PARAM_TYPE_REAL32}" for n, v in values.items()]
-    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+    write_text(path, "\n".join(lines) + "\n")         # atomic, UTF-8

@@ -77,7 +77,7 @@ class RunConfig:
     zenoh_vehicle: str = "sitl1"           # key expressions kfsitl/<vehicle>/...
     zenoh_fallback: bool = False           # listen endpoint in use: fall back to a free port (CLI default)
     plant: str = "auto"                    # plant in a worker process | inline | auto (process with ≥ 2 CPUs)
-    stop: object = None                    # callable() -> bool, asked once per block: True ends the run early
+    stop: object = None                    # callable() -> bool, asked before every tick: True ends the run there
     record_sensors: Path | None = None     # write what reached the firmware's ports here (hil/sensor_stream.py)
     sensors: object = None                 # hil.sensor_stream.SensorStream: replay it instead of plant + links
     firmware_overrides: dict | None = None  # extra [firmware] keys on top of the scenario's (origin "override")
@@ -110,6 +110,7 @@ class RunResult:
     nees_note: str | None = None                      # why there is no NEES (simulator truth)
     source: dict = field(default_factory=lambda: {"kind": "plant"})   # or the replayed sensor stream's description
     firmware_params: dict = field(default_factory=dict)   # {name: {value, unit, origin}} in effect (tuning.py)
+    stopped_early: bool = False                       # cfg.stop ended the run before its duration (duration_s: reached)
 
 
 def world_field_ned_gauss(lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
@@ -227,7 +228,11 @@ def _tuning_layers(cfg: RunConfig) -> tuple:
 
 
 def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
-    """Plant block → sensors → links → firmware ticks (and the 10 ms rows); host time per layer."""
+    """Plant block → sensors → links → firmware ticks (and the 10 ms rows); host time per layer.
+
+    ``cfg.stop`` is asked before every tick: True ends the run at that tick boundary (the rest of the
+    plant's block, simulated ahead, is dropped); ``ticks`` is the number of ticks run.
+    """
     plant, sensors, lk, fw = rig.plant, rig.sensors, rig.lk, rig.fw
     imu_link, can = lk.imu_tx, lk.sensor_tx
     gnss_latency_us = sensors.gnss.latency_us
@@ -264,20 +269,29 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         layer_ns["sensors"] += c2 - c1
         layer_ns["link_send"] += clock() - c2
         tb_t = tb.t_us
+        done = len(tb_t)                # ticks of this block run: fewer when stop() ends the run mid-block
         if pace is None:                # lockstep: the 1 kHz loop without the pacing test
             for k, t_us in enumerate(tb_t.tolist()):
+                if stop():
+                    done = k
+                    break
                 tick_fn(t_us)
                 if t_us % LOG_PERIOD_US == 0:
                     record(t_us, tb, k)
         else:
             for k, t_us in enumerate(tb_t.tolist()):
+                if stop():
+                    done = k
+                    break
                 pace(t_us)
                 tick_fn(t_us)
                 if t_us % LOG_PERIOD_US == 0:
                     record(t_us, tb, k)
         if srec is not None:
             srec.after_block(tb)       # the block's receives are in: drain them into the stream's columns
-        tick += len(tb_t)
+        tick += done
+        if done < len(tb_t):
+            break
         if cfg.progress is not None and (tick % progress_every) < BLOCK:
             cfg.progress(tick / n_ticks)
     return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": layer_ns,
@@ -306,6 +320,7 @@ def run(cfg: RunConfig) -> RunResult:
     if loop["ticks"] < n_ticks:        # stopped early: the result covers what was simulated
         duration_s = loop["ticks"] * TICK_US / 1e6
     res = _result(cfg, rig, rec, loop, duration_s, startup_s)
+    res.stopped_early = loop["ticks"] < n_ticks
     if rig.srec is not None:
         rig.srec.write(Path(cfg.record_sensors), {
             "scenario": sc, "seed": cfg.seed, "links_mapping": rig.lk.mapping, "duration_s": duration_s,
@@ -338,13 +353,19 @@ def _replay_loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict
     progress_every = max(1, n_ticks // 20)
     while tick < n_ticks and not stop():
         tb = stream.truth_block(tick, min(BLOCK, n_ticks - tick))
+        done = tb.t_us.size
         for k, t_us in enumerate(tb.t_us.tolist()):
+            if stop():
+                done = k
+                break
             if pace is not None:
                 pace(t_us)
             tick_fn(t_us)
             if t_us % LOG_PERIOD_US == 0:
                 record(t_us, tb, k)
-        tick += tb.t_us.size
+        tick += done
+        if done < tb.t_us.size:
+            break
         if cfg.progress is not None and (tick % progress_every) < BLOCK:
             cfg.progress(tick / n_ticks)
     return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": {},

@@ -34,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import atomic_write
 from links.messages import BaroSample, GnssFix, ImuSample, MagSample
 
 from .error_truth import ErrorTruthLog, RecordedErrorTruth
@@ -173,7 +174,8 @@ class StreamRecorder:
         """Write the file; ``meta``: scenario (dict), seed, links_mapping, duration_s, tick_us,
         recorded_filter, firmware (dict), links (the link report)."""
         tr = self.truth.arrays()
-        t, q, v, p = tr["trajectory"]
+        n = int(round(float(meta["duration_s"]) * 1e6 / int(meta["tick_us"])))
+        t, q, v, p = (a[:n] for a in tr["trajectory"])   # a run stopped mid-block: its ticks, not the block's
         sc = meta["scenario"]
         arrays = {
             "format": np.array(FORMAT), "version": np.array(VERSION, np.int64),
@@ -187,7 +189,7 @@ class StreamRecorder:
             "error/t_us": tr["t_us"], "error/values": tr["values"],
             "error/baro_offset_pa": np.array(tr["baro_offset_pa"]), "error/home_alt_m": np.array(tr["home_alt_m"]),
         }
-        with open(path, "wb") as f:
+        with atomic_write(path, "wb") as f:
             np.savez_compressed(f, **arrays)
 
 

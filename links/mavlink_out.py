@@ -77,6 +77,7 @@ from pathlib import Path
 # dialect that includes it, so readers using mavutil's default ``ardupilotmega`` decode our bytes.
 from pymavlink.dialects.v20 import common as mavlink2
 
+from .atomic_file import AtomicFile
 from .mavlink_fast import FrameEncoder
 
 __all__ = [
@@ -271,6 +272,7 @@ class MavlinkOut:
         self._batch: list[bytes] | None = None    # frames held for one datagram (begin_batch / end_batch)
         self._sock: socket.socket | None = None
         self._tlog = None
+        self._tlog_file: AtomicFile | None = None
         self._addr: tuple[str, int] | None = None
 
         # Validate and resolve first (no resources held yet), so a bad URL leaks nothing.
@@ -294,7 +296,9 @@ class MavlinkOut:
             sig.timestamp = host_signing_timestamp()
 
         if self.tlog_path is not None:
-            self._tlog = open(self.tlog_path, "wb")  # closed in close()
+            # written under a temporary name, renamed to tlog_path by close(): never a half-written tlog
+            self._tlog_file = AtomicFile(self.tlog_path, "wb")
+            self._tlog = self._tlog_file.file
         if self._addr is not None:
             try:
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -461,13 +465,14 @@ class MavlinkOut:
             self._tlog.flush()
 
     def close(self) -> None:
-        """Close the tlog (flushing it) and the socket. Safe to call more than once."""
+        """Close the tlog (flushing it and renaming it into place) and the socket. Safe to call more than once."""
         self._closed = True
-        tlog, self._tlog = self._tlog, None
+        self._tlog = None
+        tlog, self._tlog_file = self._tlog_file, None
         sock, self._sock = self._sock, None
         try:
             if tlog is not None:
-                tlog.close()
+                tlog.commit()
         finally:
             if sock is not None:
                 sock.close()

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_sim.mav_params import write_param_file
+from links.atomic_file import atomic_write, write_text
 
 from .compare import quat_to_euler_deg
 
@@ -44,7 +45,7 @@ def write_csv(path: Path, cols: list[str], t_us: np.ndarray, data: np.ndarray) -
     lines = [",".join(cols)]
     for i in range(len(t_us)):
         lines.append(str(int(t_us[i])) + "," + ",".join("" if not math.isfinite(v) else f"{v:.9g}" for v in data[i]))
-    path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 def _nan(n: int, k: int) -> np.ndarray:
@@ -62,7 +63,7 @@ def write_replay(res, out_dir: Path, plot: bool = True) -> None:
     ref_rows = np.column_stack([quat_to_euler_deg(ref["q"]), ref["q"], ref.get("p", _nan(n, 3)),
                                 ref.get("v", _nan(n, 3))])
     write_csv(out_dir / "reference.csv", TRUTH_COLS, res.t_us, ref_rows)
-    (out_dir / "compare.json").write_text(json.dumps(clean(res.compare), indent=1, allow_nan=False) + "\n")
+    write_text(out_dir / "compare.json", json.dumps(clean(res.compare), indent=1, allow_nan=False) + "\n")
     write_param_file(out_dir / "params.txt", res.fw_report["telemetry"]["params"])
     if plot:
         write_overlay(res, out_dir / "attitude.png")
@@ -90,7 +91,8 @@ def write_overlay(res, path: Path) -> None:
     axes[0].set_title(f"{res.compare['log']}: {res.compare['filter']} vs {res.compare['reference']}")
     axes[-1].set_xlabel("firmware time (s)")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=90)
     plt.close(fig)
 
 
@@ -117,5 +119,5 @@ def write_table(compares: list[dict], path: Path) -> str:
     if notes:
         lines += ["", *[f"- {n}" for n in notes]]
     text = "\n".join(lines) + "\n"
-    Path(path).write_text(text)
+    write_text(path, text)
     return text

@@ -52,6 +52,7 @@ class ReplayOptions:
     mavlink_out: str | None = None
     tlog_path: Path | None = None
     realtime: bool = False
+    stop: object = None              # callable() -> bool, asked before every tick: True ends the replay there
 
 
 @dataclass
@@ -64,6 +65,7 @@ class ReplayResult:
     fw_report: dict
     cpu_s: float
     log_s: float
+    interrupted: bool = False        # ``stop`` ended it before the window's end (the rows cover what was replayed)
 
 
 def declination_deg(params: dict) -> tuple[float, str]:
@@ -114,8 +116,12 @@ def home_of(log: LogData) -> tuple[float, float, float]:
     return (float(g["lat_deg"][k]), float(g["lon_deg"][k]), float(g["alt_m"][k]))
 
 
-def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
-    """Tick every 1 ms; a 10 ms row of the snapshot; each fused measurement's innovation and NIS."""
+def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool, stop):
+    """Tick every 1 ms; a 10 ms row of the snapshot; each fused measurement's innovation and NIS.
+
+    ``stop()`` is asked before every tick: True ends the loop at that tick boundary. Returns the rows,
+    the innovations, the time of the last tick run (``t_first - TICK_US`` if none) and whether ``stop``
+    ended the loop."""
     n_rows = (t_last - t_first) // ROW_US + 2
     t_rows = np.zeros(n_rows, np.int64)
     rows = np.full((n_rows, len(fw.snapshot())), np.nan)
@@ -125,9 +131,15 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
     innov = {k: [] for _, k in kinds}
     tick, snapshot = fw.tick, fw.snapshot
     n_fus, i = est.fusions, 0
+    t_done = t_first - TICK_US
     fw.start(t_first)
+    stopped = False
     for t in range(t_first, t_last + 1, TICK_US):
+        if stop():
+            stopped = True
+            break
         tick(t)
+        t_done = t
         if pace:
             fw.pace(t)
         if est.fusions != n_fus:
@@ -144,7 +156,7 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
             if fw.initialised:
                 rows[i] = snapshot()
             i += 1
-    return t_rows[:i], rows[:i], innov
+    return t_rows[:i], rows[:i], innov, t_done, stopped
 
 
 def _ned_about(home, ref_geo: np.ndarray, p_ned: np.ndarray, undulation_m: float) -> np.ndarray:
@@ -210,7 +222,8 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     fw = Firmware(firmware_config(log, mapped, opts, home, m_ned), imu_rx, sensor_rx)
     t_first = (t_from // TICK_US + 1) * TICK_US
     c0 = time.process_time()
-    t_rows, rows, innov = _loop(fw, t_first, t_to + TICK_US, opts.realtime)
+    t_rows, rows, innov, t_done, interrupted = _loop(fw, t_first, t_to + TICK_US, opts.realtime,
+                                                     opts.stop or (lambda: False))
     cpu_s = time.process_time() - c0
     fw.close()
     fw_rep = fw.report()
@@ -224,7 +237,8 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     cmp = {"log": Path(log.path).name, "filter": opts.filter, "dtype": opts.dtype, "reference": ref_name,
            **score(t_rows, scored_est, ref, t_start),
            "imu_rate_hz": log.imu.rate_hz(), "imu_source": log.imu.source,
-           "window_s": [round((t_start - t_imu0) * 1e-6, 6), round((t_rows[-1] - t_imu0) * 1e-6, 6)]}
+           "window_s": [round((t_start - t_imu0) * 1e-6, 6),
+                        round(((t_rows[-1] if len(t_rows) else t_first) - t_imu0) * 1e-6, 6)]}
     if ekf2 is not None:
         cmp["ekf2_vs_reference"] = score(t_rows, ekf2, ref, t_start)
     if fw.filter.layout.has("gyro_bias"):
@@ -246,4 +260,8 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
                      "params": mapped.origin, "unmapped_params": mapped.unmapped}
     log_s = (t_rows[-1] - t_rows[0]) * 1e-6 if len(t_rows) > 1 else 0.0
     cmp["speed"] = {"cpu_s": cpu_s, "log_s": log_s, "x_log_time": log_s / cpu_s if cpu_s > 0 else None}
-    return ReplayResult(t_rows, est, ref, ekf2, cmp, fw_rep, cpu_s, log_s)
+    # log time (s from the first IMU sample) the firmware was ticked to, and the window's end
+    cmp["interrupted"] = interrupted
+    cmp["sim_time_reached_s"] = round((t_done - t_imu0) * 1e-6, 6)
+    cmp["sim_time_requested_s"] = round((t_to - t_imu0) * 1e-6, 6)
+    return ReplayResult(t_rows, est, ref, ekf2, cmp, fw_rep, cpu_s, log_s, interrupted)

@@ -21,6 +21,8 @@ import json
 import math
 from pathlib import Path
 
+from links.atomic_file import write_text as atomic_text
+
 MAX_HOURS = 24.0
 
 
@@ -139,5 +141,5 @@ def run_allan(profile: str, hours: float, json_path: str | None, seed: int = 1) 
         raise AllanInputError(f"kfsitl allan needs allantools (pip install allantools): {e}") from None
     print_report(rep)
     if json_path is not None:
-        Path(json_path).write_text(json.dumps(rep, indent=2) + "\n")
+        atomic_text(json_path, json.dumps(rep, indent=2) + "\n")
     return 0

@@ -11,9 +11,10 @@ from __future__ import annotations
 import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
+
+from links.atomic_file import write_text as atomic_text
 
 G = 9.80665
 
@@ -240,5 +241,5 @@ def run_bench(what: str, json_path: str | None, quick: bool = False) -> int:
     cases = bench_kernels(quick=quick)
     print_table(cases)
     if json_path:
-        Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
+        atomic_text(json_path, json.dumps({"cases": cases}, indent=2) + "\n")
     return 0

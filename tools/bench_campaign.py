@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from links.atomic_file import write_text as atomic_text
+
 FIVE = ("eskf", "eskf15", "iekf", "inekf", "mekf")
 
 
@@ -112,5 +114,5 @@ def run_bench_campaign(json_path: str | None, quick: bool = False) -> int:
           f"target ≥ {w['target_speedup']}×; load average "
           f"{w['load_avg_before']:.2f} before, {w['load_avg_after']:.2f} after, on {os.cpu_count()} CPUs)")
     if json_path:
-        Path(json_path).write_text(json.dumps({"filters_shared_plant": f, "workers": w}, indent=1) + "\n")
+        atomic_text(json_path, json.dumps({"filters_shared_plant": f, "workers": w}, indent=1) + "\n")
     return 0

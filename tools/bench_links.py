@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import write_text as atomic_text
+
 
 def _median_us(fn, n: int, repeats: int = 5) -> float:
     fn(0)
@@ -240,5 +242,5 @@ def run_bench_links(json_path: str | None, quick: bool = False) -> int:
     cases = bench_links(quick=quick)
     print_table(cases)
     if json_path:
-        Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
+        atomic_text(json_path, json.dumps({"cases": cases}, indent=2) + "\n")
     return 0

@@ -13,6 +13,8 @@ import json
 import statistics
 from pathlib import Path
 
+from links.atomic_file import write_text as atomic_text
+
 ULOG = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ulog"
 CASES = (("eskf", "pyulog_sample_auavx21_2016.ulg"), ("eskf", "sitl_pyulog_px4_events_takeoff.ulg"),
          ("mekf", "pyulog_sample_auavx21_2016.ulg"))
@@ -53,5 +55,5 @@ def run_bench_replay(json_path: str | None, quick: bool = False) -> int:
         print(f"{c['case']:48s} {c['log_s']:7.1f} {c['cpu_s']:7.2f} {c['x_log_time']:10.1f}×"
               f"{'' if c['ok'] else '  below target'}")
     if json_path:
-        Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
+        atomic_text(json_path, json.dumps({"cases": cases}, indent=2) + "\n")
     return 0

@@ -20,9 +20,10 @@ from __future__ import annotations
 
 import json
 import time
-from pathlib import Path
 
 import numpy as np
+
+from links.atomic_file import write_text as atomic_text
 
 HOME = dict(home_lat_deg=47.397742, home_lon_deg=8.545594, home_alt_m=488.0)
 BLOCK = 1000
@@ -125,5 +126,5 @@ def run_bench_sim(json_path: str | None, quick: bool = False) -> int:
     cases = bench_sim(quick=quick)
     print_sim_table(cases)
     if json_path:
-        Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
+        atomic_text(json_path, json.dumps({"cases": cases}, indent=2) + "\n")
     return 0

@@ -18,6 +18,7 @@ import json
 import tempfile
 from pathlib import Path
 
+from links.atomic_file import write_text as atomic_text
 from tools.cli_common import EXIT_INTERRUPTED
 from tools.run_cli import run_command
 
@@ -51,5 +52,5 @@ def run_bench_sitl(json_path: str | None, quick: bool = False, scenario: str = "
               f"real-time factor {c['realtime_factor']:6.1f}× (on CPU time {c['realtime_factor_cpu']:6.1f}×)   "
               + ", ".join(f"{k} {v:.0f}%" for k, v in top), flush=True)
     if json_path:
-        Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
+        atomic_text(json_path, json.dumps({"cases": cases}, indent=2) + "\n")
     return 0

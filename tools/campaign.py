@@ -21,6 +21,7 @@ import sys
 import time
 from pathlib import Path
 
+from links.atomic_file import write_text
 from tools.campaign_spec import CampaignSpec, code_version, expand
 from tools.campaign_store import ResultStore, write_parquet
 
@@ -187,5 +188,5 @@ def run_campaign(spec: CampaignSpec, out: Path, workers: int | None = None, sche
     doc["figures"] = write_figures(spec, rows, store, Path(out))
     from tools.report import _clean
 
-    (Path(out) / "campaign.json").write_text(json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
+    write_text(Path(out) / "campaign.json", json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
     return doc

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import write_text as atomic_text
 from tools.cli_common import UsageError
 
 
@@ -125,7 +126,7 @@ def cmd_compare(args) -> int:
         raise UsageError("campaign compare: expected two campaign folders: kfsitl campaign compare A/ B/")
     doc = compare(args.target[1], args.target[2], args.alpha)
     if args.json:
-        Path(args.json).write_text(json.dumps(doc, indent=1) + "\n")
+        atomic_text(args.json, json.dumps(doc, indent=1) + "\n")
     if args.quiet:
         return 0
     print(f"kfsitl campaign compare: A = {doc['a']}, B = {doc['b']} (Wilcoxon signed-rank on paired seeds, "

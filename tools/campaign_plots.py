@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import atomic_write
 from tools.campaign_summary import SUBSETS, group_key, rmse_value
 
 
@@ -65,7 +66,8 @@ def _anees_figure(scenario: str, groups: dict, store, path: Path) -> bool:
         axes[-1].set_xlabel("horizon time (s)")
         fig.suptitle(f"{scenario}: ANEES against time, 95 % χ² band for the run count")
         fig.tight_layout()
-        fig.savefig(path, dpi=90)
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=90)
     plt.close(fig)
     return drawn
 
@@ -98,7 +100,8 @@ def _envelope_figure(scenario: str, groups: dict, store, path: Path) -> bool:
             ax.set_xlabel("time (s)")
         fig.suptitle(f"{scenario}: error RMS across runs (solid) and the filter's mean ±3σ (dashed)")
         fig.tight_layout()
-        fig.savefig(path, dpi=90)
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=90)
     plt.close(fig)
     return drawn
 
@@ -120,7 +123,8 @@ def _box_figure(scenarios: list[str], rows: list[dict], path: Path) -> bool:
             axes[i][j].set_title(f"{sc}: {m} RMSE ({'m' if m == 'horizontal' else '°'})", fontsize=9)
     if drawn:
         fig.tight_layout()
-        fig.savefig(path, dpi=90)
+        with atomic_write(path, "wb") as f:
+            fig.savefig(f, format="png", dpi=90)
     plt.close(fig)
     return drawn
 

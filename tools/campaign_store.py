@@ -9,11 +9,12 @@ the PNGs). A run is done for ``--resume`` when its result exists and succeeded; 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
+
+from links.atomic_file import atomic_write, write_text
 
 CAMPAIGN_FILES = ("runs.parquet", "campaign.json", "campaign.md")
 FIGURE_GLOBS = ("anees_*.png", "envelope_*.png", "rmse_box.png")
@@ -55,12 +56,9 @@ class ResultStore:
         """Write the run's series, then its row (atomically: the row marks the run done)."""
         key = row["key"]
         if series is not None:
-            tmp = self.series / f".{key}.tmp.npz"
-            np.savez(tmp, **series)
-            os.replace(tmp, self.series / f"{key}.npz")
-        tmp = self.results / f".{key}.tmp"
-        tmp.write_text(json.dumps(row, allow_nan=False, default=_json_default) + "\n")
-        os.replace(tmp, self.results / f"{key}.json")
+            with atomic_write(self.series / f"{key}.npz", "wb") as f:
+                np.savez(f, **series)
+        write_text(self.results / f"{key}.json", json.dumps(row, allow_nan=False, default=_json_default) + "\n")
 
     def row(self, key: str) -> dict | None:
         f = self.results / f"{key}.json"
@@ -108,7 +106,8 @@ def write_parquet(rows: list[dict], path: Path) -> None:
                 seen.add(k)
                 cols.append(k)
     table = pa.table({c: _column([r.get(c) for r in rows]) for c in cols})
-    pq.write_table(table, path)
+    with atomic_write(path, "wb") as f:
+        pq.write_table(table, f)
 
 
 def read_parquet(path: Path) -> list[dict]:

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import write_text
+
 RMSE = {"roll": ("attitude_rmse_deg.roll",), "pitch": ("attitude_rmse_deg.pitch",),
         "yaw": ("attitude_rmse_deg.yaw",), "horizontal": ("position_rmse_m.horizontal",),
         "vertical": ("position_rmse_m.down",),
@@ -172,4 +174,4 @@ def markdown(doc: dict) -> str:
 
 
 def write_markdown(doc: dict, path: Path) -> None:
-    Path(path).write_text(markdown(doc))
+    write_text(path, markdown(doc))

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 130          # 128 + SIGINT; a SIGTERM ends with 143 (tools/interrupt.py)
 
 
 class UsageError(Exception):
@@ -72,12 +72,18 @@ def check_out_file(path: str | None, flag: str) -> None:
 
 
 def guarded(command, *args) -> int:
-    """``command(*args)``'s exit code; a UsageError → one error line and 2, Ctrl-C → 130."""
+    """``command(*args)``'s exit code; a UsageError → one error line and 2, Ctrl-C → 130, an aborting
+    SIGTERM (tools/interrupt.SignalAbort) → 143."""
+    from tools.interrupt import SignalAbort
+
     try:
         return command(*args)
     except UsageError as e:
         print(f"kfsitl: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except SignalAbort as e:
+        print(f"kfsitl: interrupted ({e})", file=sys.stderr)
+        return e.exit_code
     except KeyboardInterrupt:
         print("kfsitl: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -1,4 +1,7 @@
-"""Ctrl-C during a run: end the loop and keep what was simulated, rather than lose everything."""
+"""Ctrl-C or SIGTERM during a run: end the loop at the next tick and keep what was simulated.
+
+Exit codes follow the shell's 128 + signal number: 130 for SIGINT (Ctrl-C), 143 for SIGTERM.
+"""
 
 from __future__ import annotations
 
@@ -6,36 +9,67 @@ import signal
 import threading
 
 
-class StopOnCtrlC:
-    """Ctrl-C during a run's loop ends the loop after the current block (1 s of simulation), so that
-    the outputs cover what was simulated (the CLI exits 130); before the loop (start-up, compiling),
-    or a second time, it aborts with KeyboardInterrupt as usual.
+class SignalAbort(KeyboardInterrupt):
+    """A signal that ends the command at once (before the loop, or a second signal): exit ``128 + signum``."""
 
-    Use as a context manager around ``run(cfg)`` with ``cfg.stop = this.requested``: the loop asks it
-    once per block, and its first call marks the loop as started. ``stopped`` tells the caller that
-    the run was cut short. Outside the main thread (no signal handlers there) it does nothing.
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
+        self.exit_code = 128 + int(signum)
+
+
+class StopOnSignal:
+    """SIGINT or SIGTERM during a run's loop ends the loop before the next tick, so that the outputs
+    cover what was simulated (the CLI exits ``exit_code``: 130 or 143); before the loop (start-up,
+    compiling), or a second time, it aborts with :class:`SignalAbort` (a KeyboardInterrupt).
+
+    Use as a context manager around the run with ``stop = this.requested``: the loop asks it before
+    every tick (an attribute read and a return: ~50 ns against a tick's tens of µs), and its first
+    call marks the loop as started. ``stopped`` tells the caller that the run was cut short. Outside
+    the main thread (no signal handlers there) it does nothing.
     """
 
-    def __init__(self):
+    def __init__(self, signals=(signal.SIGINT, signal.SIGTERM)):
         self.stopped = False
+        self.signum: int | None = None
+        self._signals = tuple(signals)
         self._in_loop = False
-        self._old = None
+        self._old: dict = {}
+
+    @property
+    def exit_code(self) -> int:
+        """128 + the signal that stopped the run (130 for SIGINT, 143 for SIGTERM); 0 if none did."""
+        return 128 + self.signum if self.signum is not None else 0
+
+    @property
+    def signame(self) -> str:
+        """``SIGINT`` / ``SIGTERM``: the signal that stopped the run ("" if none did)."""
+        return signal.Signals(self.signum).name if self.signum is not None else ""
 
     def requested(self) -> bool:
         self._in_loop = True
         return self.stopped
 
-    def _on_sigint(self, signum, frame) -> None:
+    def _on_signal(self, signum, frame) -> None:
         if self.stopped or not self._in_loop:
-            raise KeyboardInterrupt
+            raise SignalAbort(signum)
         self.stopped = True
+        self.signum = int(signum)
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._on_sigint)
+            for s in self._signals:
+                self._old[s] = signal.signal(s, self._on_signal)
         return self
 
     def __exit__(self, *exc) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old = {}
+
+
+class StopOnCtrlC(StopOnSignal):
+    """:class:`StopOnSignal` for SIGINT only (a campaign: SIGTERM keeps its default and ends the process)."""
+
+    def __init__(self):
+        super().__init__((signal.SIGINT,))

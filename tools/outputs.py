@@ -1,6 +1,8 @@
 """Where kfsitl writes: the out dir (prepared and cleaned before a run) and single output files.
 
 Checked before any work starts, so that a bad path fails at once, not after a long run or benchmark.
+Every output file is written atomically (``atomic_write``, links/atomic_file.py: a temporary name in
+the same folder, renamed when complete), so an interrupted or killed run leaves no half-written file.
 """
 
 from __future__ import annotations
@@ -8,6 +10,11 @@ from __future__ import annotations
 import errno
 import os
 from pathlib import Path
+
+from links.atomic_file import AtomicFile, atomic_write, stale_temp_files, write_bytes, write_text
+
+__all__ = ["AtomicFile", "OutputPathError", "atomic_write", "check_out_file", "clean_out_dir", "kfsitl_files",
+           "prepare_out_dir", "write_bytes", "write_text"]
 
 
 class OutputPathError(ValueError):
@@ -25,11 +32,15 @@ def kfsitl_files() -> tuple[str, ...]:
 def clean_out_dir(out_dir: Path, names) -> list[str]:
     """Remove the files ``names`` from ``out_dir`` (an earlier run's outputs); return those removed.
 
-    Only these names, only regular files or links: anything else in the folder is the user's. A
-    folder in the way of one of them raises IsADirectoryError (the run could not write that file).
+    Only these names (and their temporary files, left by a run killed while writing them), only
+    regular files or links: anything else in the folder is the user's. A folder in the way of one
+    of them raises IsADirectoryError (the run could not write that file).
     """
     removed = []
     for name in names:
+        for tmp in stale_temp_files(out_dir, name):
+            tmp.unlink()
+            removed.append(tmp.name)
         f = Path(out_dir) / name
         if f.is_file() or f.is_symlink():
             f.unlink()

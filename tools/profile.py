@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import atomic_write, write_text
+
 EXIT_BROKEN = 1
 PROFILE_FILES = ("profile.json", "profile.png")     # what cmd_profile writes into its out dir
 
@@ -112,7 +114,8 @@ def write_png(path: Path, res, prof: dict) -> None:
     fig.suptitle(f"kfsitl profile: {prof['scenario']}, {prof['filter']}, seed {prof['seed']}, "
                  f"{prof['duration_s']:.0f} s, budgets {'kept' if prof['budgets_ok'] else 'BROKEN'}")
     fig.tight_layout()
-    fig.savefig(path, dpi=90)
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=90)
     plt.close(fig)
 
 
@@ -147,7 +150,7 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
     prof = build_profile(res, budgets, seed_source)
     from tools.report import _clean
 
-    (out / "profile.json").write_text(json.dumps(_clean(prof), indent=2, allow_nan=False) + "\n")
+    write_text(out / "profile.json", json.dumps(_clean(prof), indent=2, allow_nan=False) + "\n")
     write_png(out / "profile.png", res, prof)
     print_table(prof)
     print(f"  outputs in {out}/ ({', '.join(PROFILE_FILES)})")

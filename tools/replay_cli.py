@@ -82,7 +82,7 @@ def _summary(c: dict, out: Path) -> None:
         print(f"         note: {note}")
 
 
-def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
+def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url, stop) -> dict:
     from replay.outputs import REPLAY_FILES, write_replay
     from replay.run import ReplayInputError, ReplayOptions, replay
     from tools.cli_common import prepare_out
@@ -94,7 +94,7 @@ def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
     warm_kernels(flt, args.dtype, quiet=args.quiet)
     opts = ReplayOptions(filter=flt, dtype=args.dtype, ekf2_overrides=ekf2, firmware_params=ours,
                          from_s=args.from_s, to_s=args.to_s, convergence_s=args.convergence, mavlink_out=url,
-                         tlog_path=out / "telemetry.tlog", realtime=args.realtime)
+                         tlog_path=out / "telemetry.tlog", realtime=args.realtime, stop=stop)
     try:
         res = replay(log, opts)
     except ReplayInputError as e:
@@ -106,6 +106,14 @@ def _one(log, flt: str, args, ekf2: dict, ours: dict, out: Path, url) -> dict:
 
 
 def cmd_replay(args) -> int:
+    """``kfsitl replay``; SIGINT / SIGTERM stop the replay at the next tick (exit 130 / 143, tools/interrupt.py)."""
+    from tools.interrupt import StopOnSignal
+
+    with StopOnSignal() as ctrl_c:
+        return _cmd_replay(args, ctrl_c)
+
+
+def _cmd_replay(args, ctrl_c) -> int:
     from firmware_sim.estimator_task import FILTERS
     from tools.run_cli import _mavlink_url
 
@@ -119,7 +127,11 @@ def cmd_replay(args) -> int:
               f"{(log.imu.t_us[-1] - log.imu.t_us[0]) * 1e-6:.1f} s; reference "
               f"{'groundtruth' if 'groundtruth' in log.attitude else log.onboard_name}")
     t0 = time.time()
-    compares = [_one(log, f, args, ekf2, ours, out / f if len(filters) > 1 else out, url) for f in filters]
+    compares = []
+    for f in filters:           # after a signal, the filter being replayed is written and the rest skipped
+        compares.append(_one(log, f, args, ekf2, ours, out / f if len(filters) > 1 else out, url, ctrl_c.requested))
+        if ctrl_c.stopped:
+            break
     if len(filters) > 1:
         from replay.outputs import TABLE_FILE, write_table
 
@@ -128,4 +140,9 @@ def cmd_replay(args) -> int:
             sys.stdout.write(text)
     if not args.quiet:
         print(f"  done in {time.time() - t0:.1f} s")
+    if ctrl_c.stopped:
+        c = compares[-1]
+        print(f"kfsitl: interrupted ({ctrl_c.signame}): {c['filter']} replayed to {c['sim_time_reached_s']:.1f} s "
+              f"of log time; the outputs cover that part", file=sys.stderr)
+        return ctrl_c.exit_code
     return 0

@@ -13,6 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from links.atomic_file import write_text
 from tools.verdict import run_warnings
 
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
@@ -122,7 +123,7 @@ def write_csv(path: Path, cols: list[str], t_us: np.ndarray, data: np.ndarray) -
     for i in range(len(t_us)):
         row = data[i]
         lines.append(str(int(t_us[i])) + "," + ",".join("" if not math.isfinite(v) else f"{v:.9g}" for v in row))
-    path.write_text("\n".join(lines) + "\n")
+    write_text(path, "\n".join(lines) + "\n")
 
 
 def _clean(o):
@@ -154,6 +155,8 @@ def build_report(res, seed_source: str = "default", interrupted: bool = False) -
         "seed": cfg.seed,
         "seed_source": seed_source,
         "interrupted": interrupted,
+        "sim_time_reached_s": res.duration_s,        # = duration_s; less than requested when interrupted
+        "sim_time_requested_s": float(cfg.duration_s if cfg.duration_s is not None else sc["duration_s"]),
         "duration_s": res.duration_s,
         "realtime_factor": res.duration_s / res.loop_wall_s if res.loop_wall_s > 0 else None,
         "startup_s": res.startup_s,
@@ -207,5 +210,5 @@ def write_outputs(res, out_dir: Path, wall_start: float, seed_source: str = "def
         rep["smoothed_position_rmse_m"] = m["position_rmse_m"]
         rep["smoothed_epochs"] = sm["epochs"]
     rep["wall_s"] = time.perf_counter() - wall_start
-    (out_dir / "report.json").write_text(json.dumps(_clean(rep), indent=2, allow_nan=False) + "\n")
+    write_text(out_dir / "report.json", json.dumps(_clean(rep), indent=2, allow_nan=False) + "\n")
     return rep

@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from tools.cli_common import EXIT_INTERRUPTED, Parser, UsageError, guarded, positive_float, prepare_out, seed_arg
+from tools.cli_common import Parser, UsageError, guarded, positive_float, prepare_out, seed_arg
 
 
 def add_run_parser(sub, filters: dict) -> None:
@@ -143,6 +143,14 @@ def _check_smooth(args, sc: dict) -> None:
 
 
 def cmd_run(args) -> int:
+    """``kfsitl run``; SIGINT / SIGTERM stop the loop at the next tick (exit 130 / 143, tools/interrupt.py)."""
+    from tools.interrupt import StopOnSignal
+
+    with StopOnSignal() as ctrl_c:
+        return _cmd_run(args, ctrl_c)
+
+
+def _cmd_run(args, ctrl_c) -> int:
     wall_start = time.perf_counter()
     from hil.scenario import ScenarioError, load_scenario, resolve_seed
     from links.mavlink_out import MavlinkUrlError
@@ -169,13 +177,11 @@ def cmd_run(args) -> int:
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
-    from tools.interrupt import StopOnCtrlC
     from tools.report import write_outputs
 
     def progress(frac: float) -> None:
         print(f"\r  simulating... {frac * 100:5.1f} %", end="", file=sys.stderr, flush=True)
 
-    ctrl_c = StopOnCtrlC()
     cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
                     duration_s=args.duration if stream is None else stream.duration_s, out_dir=out,
                     realtime=args.realtime, mavlink_out=url,
@@ -196,8 +202,7 @@ def cmd_run(args) -> int:
 
     warm_kernels(args.filter, args.dtype, quiet=args.quiet)     # first-use compile: visible, not in "start-up"
     try:
-        with ctrl_c:
-            res = run(cfg)
+        res = run(cfg)
     except (ZenohError, LinkSetupError, ScenarioError, MavlinkUrlError) as e:
         raise UsageError(str(e)) from None
     if cfg.progress is not None:
@@ -209,16 +214,16 @@ def cmd_run(args) -> int:
             res.raw["smoothed"] = smooth_run(res)
         except ValueError as e:
             raise UsageError(f"--smooth: {e}") from None
-    rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=ctrl_c.stopped)
+    rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=res.stopped_early)
     if not args.quiet:
         print_summary(rep, out)
         note = (rep.get("links", {}).get("zenoh") or {}).get("note")
         if note:
             print(f"kfsitl: note: zenoh: {note}", file=sys.stderr)
-    if ctrl_c.stopped:
-        print(f"kfsitl: interrupted: {rep['duration_s']:.1f} s simulated; the outputs in {out}/ cover that part",
-              file=sys.stderr)
-        return EXIT_INTERRUPTED
+    if ctrl_c.stopped:          # a signal during the loop (or while the outputs were written: they are complete)
+        print(f"kfsitl: interrupted ({ctrl_c.signame}): {rep['duration_s']:.1f} s simulated; the outputs in {out}/ "
+              f"cover that part", file=sys.stderr)
+        return ctrl_c.exit_code
     return 0
 
 

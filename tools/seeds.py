@@ -15,6 +15,7 @@ import numpy as np
 
 from hil.run import RunConfig, run
 from hil.scenario import load_scenario
+from links.atomic_file import write_text as atomic_text
 from tools.report import metrics, smoothed_metrics
 
 ANEES_WINDOW_S = (5.0, 60.0)
@@ -80,7 +81,6 @@ def anees(rows: list[dict], window_s: tuple[float, float] = ANEES_WINDOW_S) -> d
 if __name__ == "__main__":
     import argparse
     import json
-    from pathlib import Path
 
     ap = argparse.ArgumentParser(description="RMSE and ANEES over seeds 1..N of the default scenario")
     ap.add_argument("filter", nargs="?", default="eskf")
@@ -93,4 +93,4 @@ if __name__ == "__main__":
         doc["anees"] = anees(rows)
     print(json.dumps(doc, indent=1))
     if a.json:
-        Path(a.json).write_text(json.dumps(doc, indent=1) + "\n")
+        atomic_text(a.json, json.dumps(doc, indent=1) + "\n")
