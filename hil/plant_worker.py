@@ -187,8 +187,11 @@ def open_plant(sc: dict, dt_us: int, seed: int, block_sizes: list[int], mode: st
 
 
 if __name__ == "__main__":
-    # a terminal's Ctrl-C reaches the whole process group: the run ends its loop and closes (kills)
-    # this worker itself, and a worker dying under it mid-block would turn that into a crash
+    # a terminal's Ctrl-C reaches the whole process group, and so does a SIGTERM sent to the group (a
+    # service manager's stop): the run ends its loop and closes (kills) this worker itself, and a worker
+    # dying under it mid-block would turn that into a crash. A run killed outright closes the pipe: the
+    # worker's next write fails and it ends (BrokenPipeError above).
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     with os.fdopen(int(sys.argv[1]), "wb", buffering=1 << 20) as _out:
         _worker_main(sys.stdin.buffer, _out)

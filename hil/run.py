@@ -249,7 +249,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     record = rec.row
     stop = cfg.stop or (lambda: False)
     srec = rig.srec
-    while tick < n_ticks and not stop():
+    while tick < n_ticks:              # stop() is asked before each tick, below
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
         c1 = clock()
@@ -351,7 +351,7 @@ def _replay_loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict
     stop = cfg.stop or (lambda: False)
     tick = 0
     progress_every = max(1, n_ticks // 20)
-    while tick < n_ticks and not stop():
+    while tick < n_ticks:              # stop() is asked before each tick, below
         tb = stream.truth_block(tick, min(BLOCK, n_ticks - tick))
         done = tb.t_us.size
         for k, t_us in enumerate(tb.t_us.tolist()):

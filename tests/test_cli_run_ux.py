@@ -167,9 +167,11 @@ def test_ctrl_c_writes_what_was_simulated(tmp_path):
                           "--out", str(tmp_path), *QUICK], cwd=ROOT, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        tlog = tmp_path / "telemetry.tlog"
+        from links.atomic_file import stale_temp_files
+
         deadline = time.monotonic() + 300
-        while not (tlog.is_file() and tlog.stat().st_size > 0):     # the loop has started
+        # the loop has started: the tlog (under its temporary name until the run closes it) is being written
+        while not any(f.stat().st_size > 0 for f in stale_temp_files(tmp_path, "telemetry.tlog")):
             assert p.poll() is None and time.monotonic() < deadline, "run ended or never started"
             time.sleep(0.2)
         time.sleep(3.0)
