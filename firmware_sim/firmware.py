@@ -62,6 +62,12 @@ STATE_LOG_FILTERS = ("eskf", "eskf15", "iekf", "ukfm")   # filters with an x, P 
 INPUT_LOG_FILTERS = ("eskf", "eskf15")                   # filters the RTS replay (tools/smooth.py) can replay
 
 
+def task_names(zenoh: bool) -> list[str]:
+    """The scheduler's tasks of a firmware with or without zenoh state out, in ``_build_tasks``' order (a
+    budget file is checked against them before a run starts)."""
+    return ["drivers", "estimator", "telemetry", "housekeeping", "health", *(["zenoh"] if zenoh else []), "gcs"]
+
+
 @dataclass
 class FirmwareConfig:
     """What the firmware is told: filter, numeric type, home, tuning inputs, outputs and their settings.
@@ -170,6 +176,7 @@ class Firmware:
             self._publish_state = self.state_out.pub.publish
             sched.add("zenoh", STATE_RATE_HZ, self.state_out_task)
         sched.add("gcs", 50, self.gcs.poll)
+        assert sched.task_names == task_names(self.state_out is not None)
         if cfg.budgets is not None:
             cfg.budgets.check_task_names(sched.task_names)
         budgets_us = cfg.budgets.tasks_us if cfg.budgets is not None else {}

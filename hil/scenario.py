@@ -152,6 +152,8 @@ def load_scenario(name_or_path: str) -> dict:
             data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{p}: bad TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{p}: bad TOML: not a UTF-8 text file") from None
     except OSError as e:
         raise ScenarioError(f"{p}: cannot read: {e.strerror}") from None
     _check(data, SCHEMA, str(p), "")

@@ -154,6 +154,10 @@ def _read_toml(path: Path) -> dict:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as e:
         raise ValueError(f"{path}: bad TOML: {e}") from None
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: bad TOML: not a UTF-8 text file") from None
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read: {e.strerror or e}") from None
 
 
 def load_profile(name_or_path: str) -> dict:

@@ -257,6 +257,8 @@ def _local_position(ulog, name: str) -> Series | None:
 
 
 def _open(path: Path):
+    if path.is_dir():
+        raise LogError(f"{path}: is a directory, not a ULog file")
     if not path.is_file():
         raise LogError(f"{path}: no such file")
     try:

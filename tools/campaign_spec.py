@@ -217,12 +217,18 @@ def build_spec(data: dict, where: str, base: Path | None, default_name: str) -> 
 
 def load_spec(path: str) -> CampaignSpec:
     p = Path(path)
+    if p.is_dir():
+        raise CampaignSpecError(f"campaign spec {path!r}: is a directory, not a .toml file")
     if not p.is_file():
         raise CampaignSpecError(f"campaign spec {path!r}: no such file")
     try:
-        data = tomllib.loads(p.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise CampaignSpecError(f"{path}: not valid TOML (not a UTF-8 text file)") from None
+    except tomllib.TOMLDecodeError as e:
         raise CampaignSpecError(f"{path}: not valid TOML ({e})") from None
+    except OSError as e:
+        raise CampaignSpecError(f"campaign spec {path!r}: cannot read it ({e.strerror or e})") from None
     return build_spec(data, str(path), p.resolve().parent, p.stem)
 
 

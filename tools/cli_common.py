@@ -43,11 +43,10 @@ def seed_arg(s: str) -> int:
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with a one-line usage hint before the one error line (no wrapped usage block)."""
+    """argparse whose errors are the CLI's one line, ``kfsitl: error: ...``, pointing at the help (no usage block)."""
 
     def error(self, message):
-        self.exit(EXIT_USAGE, f"usage: {self.prog} [options]  (see {self.prog} --help)\n"
-                              f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_USAGE, f"kfsitl: error: {message} (see {self.prog} --help)\n")
 
 
 def prepare_out(path: Path) -> Path:

@@ -122,11 +122,13 @@ def write_png(path: Path, res, prof: dict) -> None:
 def cmd_profile(args, usage_error, prepare_out) -> int:
     """Run the profile; ``usage_error`` is the CLI's exit-2 exception type, ``prepare_out`` its out-dir check."""
     from firmware_sim.budgets import BudgetError, load_budgets
+    from firmware_sim.firmware import task_names
     from hil.run import RunConfig, run
     from hil.scenario import ScenarioError, load_scenario, resolve_seed
 
     try:
         budgets = load_budgets(args.budget)
+        budgets.check_task_names(task_names(zenoh=False))     # before the out dir and the compile
     except BudgetError as e:
         raise usage_error(str(e)) from None
     try:

@@ -101,14 +101,17 @@ def _zenoh_settings(args) -> dict:
     """RunConfig's zenoh fields from the flags; a bad endpoint or vehicle name is a UsageError."""
     from links.zenoh_link import DEFAULT_LISTEN, ZenohError, check_vehicle, parse_endpoint
 
+    try:
+        vehicle = check_vehicle(args.zenoh_vehicle)    # also the zenoh sensor link's keys (--links zenoh)
+    except ZenohError as e:
+        raise UsageError(str(e)) from None
     if args.zenoh == "none":
         if args.zenoh_listen or args.zenoh_connect:
             raise UsageError("--zenoh none cannot be combined with --zenoh-listen or --zenoh-connect")
-        return {}
+        return {"zenoh_vehicle": vehicle}
     try:
         listen = [parse_endpoint(args.zenoh_listen or DEFAULT_LISTEN, "--zenoh-listen")]
         connect = [parse_endpoint(args.zenoh_connect, "--zenoh-connect")] if args.zenoh_connect else None
-        vehicle = check_vehicle(args.zenoh_vehicle)
     except ZenohError as e:
         raise UsageError(str(e)) from None
     return {"zenoh_listen": listen, "zenoh_connect": connect, "zenoh_vehicle": vehicle,
