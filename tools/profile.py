@@ -10,7 +10,8 @@ named on its own line), 2 for bad input (a malformed budget file, an unknown sce
      "tasks": {<task>: {p50_us, p99_us, max_us, budget_us, overruns, runs, start_jitter_us, load_pct}},
      "frame": {frames, load_pct: {p50, p99, max}, overruns, budget_load_p99_pct},
      "latency_ms": {<stage>: {p50, p99, max, count, budget}},
-     "layers_s": {<layer>: host seconds}, "budgets_ok": bool, "broken": [str]}
+     "layers_s": {<layer>: host seconds}, "budgets_ok": bool, "broken": [str],
+     "interrupted": bool, "sim_time_reached_s"}   (SIGINT / SIGTERM: the part run, exit 130 / 143)
 
 Task times are host time × ``--target-scale`` (see firmware_sim/scheduler.py for what that
 emulation means and does not mean). A stage without a budget has ``"budget": null``.
@@ -19,6 +20,7 @@ emulation means and does not mean). A stage without a budget has ``"budget": nul
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -120,7 +122,15 @@ def write_png(path: Path, res, prof: dict) -> None:
 
 
 def cmd_profile(args, usage_error, prepare_out) -> int:
-    """Run the profile; ``usage_error`` is the CLI's exit-2 exception type, ``prepare_out`` its out-dir check."""
+    """Run the profile; ``usage_error`` is the CLI's exit-2 exception type, ``prepare_out`` its out-dir check.
+    SIGINT / SIGTERM stop the run at the next tick: the profile covers that part (exit 130 / 143)."""
+    from tools.interrupt import StopOnSignal
+
+    with StopOnSignal() as ctrl_c:
+        return _cmd_profile(args, usage_error, prepare_out, ctrl_c)
+
+
+def _cmd_profile(args, usage_error, prepare_out, ctrl_c) -> int:
     from firmware_sim.budgets import BudgetError, load_budgets
     from firmware_sim.firmware import task_names
     from hil.run import RunConfig, run
@@ -139,7 +149,8 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
     out = prepare_out(Path(args.out) if args.out else Path("runs") / f"profile-{sc['name']}-{args.filter}-{seed}")
     duration_s = float(args.duration if args.duration is not None else sc["duration_s"])
     cfg = RunConfig(scenario=sc, filter=args.filter, seed=seed, duration_s=duration_s, out_dir=None,
-                    mavlink_out=None, quiet=True, target_scale=args.target_scale, budgets=budgets)
+                    mavlink_out=None, quiet=True, target_scale=args.target_scale, budgets=budgets,
+                    stop=ctrl_c.requested)
     print(f"kfsitl profile: scenario {sc['name']}, {duration_s:g} s, filter {args.filter}, seed {seed} "
           f"({seed_source}), sensor profile {sc['sensor_profile']}, target scale {args.target_scale:g}, "
           f"budgets {budgets.source}", flush=True)
@@ -150,12 +161,18 @@ def cmd_profile(args, usage_error, prepare_out) -> int:
     except BudgetError as e:
         raise usage_error(str(e)) from None
     prof = build_profile(res, budgets, seed_source)
+    prof["interrupted"] = res.stopped_early
+    prof["sim_time_reached_s"] = res.duration_s
     from tools.report import _clean
 
     write_text(out / "profile.json", json.dumps(_clean(prof), indent=2, allow_nan=False) + "\n")
     write_png(out / "profile.png", res, prof)
     print_table(prof)
     print(f"  outputs in {out}/ ({', '.join(PROFILE_FILES)})")
+    if ctrl_c.stopped:
+        print(f"kfsitl: interrupted ({ctrl_c.signame}): {res.duration_s:.1f} s simulated; the profile covers that "
+              f"part", file=sys.stderr)
+        return ctrl_c.exit_code
     if prof["broken"]:
         for line in prof["broken"]:
             print(f"kfsitl profile: budget broken: {line}")
