@@ -131,7 +131,7 @@ def test_bad_input_exits_2_with_one_clear_line(args, needle, tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     errors = [ln for ln in lines if "error" in ln]
     assert len(errors) == 1 and needle in errors[0], r.stderr
-    assert len(lines) == 1 or (len(lines) == 2 and lines[0].startswith("usage"))
+    assert len(lines) == 1 and lines[0].startswith("kfsitl: error: "), r.stderr     # argparse's errors too
     assert not (tmp_path / "out").exists()
 
 
