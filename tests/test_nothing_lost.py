@@ -262,3 +262,20 @@ def test_a_signalled_replay_stops_and_every_output_file_is_complete(tmp_path, si
         n += 1
     assert n == len(records)
     _check_params(out / "params.txt")
+
+
+def test_a_stopped_run_records_a_sensor_stream_that_loads_and_replays(tmp_path):
+    """--record-sensors of a run stopped mid-block: the stream holds the ticks run (its truth too), so it loads."""
+    from hil.run import RunConfig, run
+    from hil.scenario import load_scenario
+    from hil.sensor_stream import load_stream
+
+    path = tmp_path / "sensors.npz"
+    res = run(RunConfig(scenario=load_scenario("cruise"), duration_s=3.0, mavlink_out=None, plant="inline",
+                        record_sensors=path, stop=_stopped_after(1500)))
+    assert res.stopped_early and res.duration_s == pytest.approx(1.5)
+    stream = load_stream(path)
+    assert stream.n_ticks == 1500 and stream.duration_s == pytest.approx(1.5)
+    again = run(RunConfig(scenario=stream.scenario, duration_s=stream.duration_s, mavlink_out=None, sensors=stream))
+    assert np.array_equal(again.t_us, res.t_us)
+    assert np.array_equal(again.estimate["q"], res.estimate["q"], equal_nan=True)
