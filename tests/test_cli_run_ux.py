@@ -187,7 +187,7 @@ def test_ctrl_c_writes_what_was_simulated(tmp_path):
     assert rep["interrupted"] is True
     assert 1.0 <= rep["duration_s"] < 30.0
     rows = (tmp_path / "estimate.csv").read_text().splitlines()[1:]
-    assert len(rows) == round(rep["duration_s"] * 100)
+    assert len(rows) == round(rep["duration_s"] * 1e6) // 10_000     # stopped at a tick: the 10 ms rows up to it
     assert (tmp_path / "truth.csv").is_file() and (tmp_path / "params.txt").is_file()
     assert "(interrupted)" in stdout
 
