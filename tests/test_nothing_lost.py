@@ -279,3 +279,26 @@ def test_a_stopped_run_records_a_sensor_stream_that_loads_and_replays(tmp_path):
     again = run(RunConfig(scenario=stream.scenario, duration_s=stream.duration_s, mavlink_out=None, sensors=stream))
     assert np.array_equal(again.t_us, res.t_us)
     assert np.array_equal(again.estimate["q"], res.estimate["q"], equal_nan=True)
+
+
+def test_sigterm_during_start_up_exits_143_and_leaves_no_temporary_file(tmp_path):
+    """Before the loop a signal aborts at once (SignalAbort): exit 143, one line, nothing half-written."""
+    out = tmp_path / "out"
+    env = dict(os.environ, MPLBACKEND="Agg", PYTHONPATH=str(ROOT))
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "run", "--duration", "120", "--mavlink-out", "none",
+                          "--out", str(out)], cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        header = p.stdout.readline()                 # printed once the input is checked, before the start-up
+        assert header.startswith("kfsitl run:"), header
+        p.send_signal(signal.SIGTERM)
+        _, stderr = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 143, stderr
+    assert "Traceback" not in stderr and "interrupted" in stderr.splitlines()[-1]
+    assert [f.name for f in out.iterdir() if f.name.startswith(".")] == []
+    if (out / "report.json").exists():               # the signal came after the loop had started
+        assert json.loads((out / "report.json").read_text())["interrupted"] is True

@@ -19,7 +19,8 @@ import tempfile
 from pathlib import Path
 
 from links.atomic_file import write_text as atomic_text
-from tools.cli_common import EXIT_INTERRUPTED
+from tools.cli_common import EXIT_INTERRUPTED, EXIT_TERMINATED
+from tools.interrupt import SignalAbort
 from tools.run_cli import run_command
 
 CASES = (("default", []), ("hil", ["--links", "hil"]))
@@ -28,8 +29,8 @@ CASES = (("default", []), ("hil", ["--links", "hil"]))
 def _one(name: str, extra: list[str], duration_s: float, scenario: str) -> dict:
     with tempfile.TemporaryDirectory(prefix=f"kfsitl-bench-{name}-") as d:
         rc = run_command(["--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet", *extra])
-        if rc == EXIT_INTERRUPTED:          # Ctrl-C ended the run early: its figures are not the bench's
-            raise KeyboardInterrupt
+        if rc in (EXIT_INTERRUPTED, EXIT_TERMINATED):   # a signal ended the run early: not the bench's figures
+            raise SignalAbort(rc - 128)
         if rc != 0:
             raise RuntimeError(f"bench sitl case {name}: kfsitl run exited {rc}")
         rep = json.loads((Path(d) / "report.json").read_text())

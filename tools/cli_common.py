@@ -13,7 +13,8 @@ import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130          # 128 + SIGINT; a SIGTERM ends with 143 (tools/interrupt.py)
+EXIT_INTERRUPTED = 130          # 128 + SIGINT (tools/interrupt.py)
+EXIT_TERMINATED = 143           # 128 + SIGTERM
 
 
 class UsageError(Exception):
