@@ -20,13 +20,15 @@ class SignalAbort(KeyboardInterrupt):
 
 class StopOnSignal:
     """SIGINT or SIGTERM during a run's loop ends the loop before the next tick, so that the outputs
-    cover what was simulated (the CLI exits ``exit_code``: 130 or 143); before the loop (start-up,
-    compiling), or a second time, it aborts with :class:`SignalAbort` (a KeyboardInterrupt).
+    cover what was simulated (the CLI exits ``exit_code``: 130 or 143); before the loop (input checks,
+    start-up, compiling), or a second time, it aborts with :class:`SignalAbort` (a KeyboardInterrupt).
+    One that comes after the loop, while the outputs are written, is noted (``stopped``) and the
+    writing finishes.
 
-    Use as a context manager around the run with ``stop = this.requested``: the loop asks it before
-    every tick (an attribute read and a return: ~50 ns against a tick's tens of µs), and its first
-    call marks the loop as started. ``stopped`` tells the caller that the run was cut short. Outside
-    the main thread (no signal handlers there) it does nothing.
+    Use as a context manager around the whole command with ``stop = this.requested``: the loop asks
+    it before every tick (a call, an attribute store and a read: well under 1 µs against a tick's tens
+    of µs), and its first call marks the loop as started. ``stopped`` tells the caller that a signal
+    came. Outside the main thread (no signal handlers there) it does nothing.
     """
 
     def __init__(self, signals=(signal.SIGINT, signal.SIGTERM)):
