@@ -302,3 +302,24 @@ def test_sigterm_during_start_up_exits_143_and_leaves_no_temporary_file(tmp_path
     assert [f.name for f in out.iterdir() if f.name.startswith(".")] == []
     if (out / "report.json").exists():               # the signal came after the loop had started
         assert json.loads((out / "report.json").read_text())["interrupted"] is True
+
+
+def test_stop_on_signal_first_signal_stops_the_loop_a_second_aborts():
+    from tools.interrupt import SignalAbort, StopOnSignal
+
+    before = signal.getsignal(signal.SIGTERM)
+    with StopOnSignal() as s:
+        with pytest.raises(SignalAbort) as e:          # before the loop: abort at once
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        assert e.value.exit_code == 143 and not s.stopped
+    with StopOnSignal() as s:
+        assert s.requested() is False                  # the loop has started
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.05)
+        assert s.requested() is True and (s.exit_code, s.signame) == (130, "SIGINT")
+        with pytest.raises(SignalAbort) as e:          # a second signal aborts
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)
+        assert e.value.exit_code == 143
+    assert signal.getsignal(signal.SIGTERM) is before  # the handlers are put back
