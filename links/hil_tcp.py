@@ -90,9 +90,14 @@ class Px4SimulatorClient:
         self.stats = {"bytes_in": 0, "bytes_out": 0, "actuator_msgs": 0, "truth_msgs": 0, "truth_rejected": 0}
         self.truth: list[SimTruth] = []    # decoded, not yet taken by the link above
         self.hil.on_other = self._on_other
+        self._sock = None
+        try:                                          # a host name that does not resolve will not start to
+            socket.getaddrinfo(host, self.port, socket.AF_INET, socket.SOCK_STREAM)
+        except (socket.gaierror, UnicodeError) as e:
+            raise SimulatorLinkError(f"cannot connect to the simulator at tcp {host}:{self.port}: "
+                                     f"cannot resolve host {host!r} ({e})") from None
         deadline = time.monotonic() + connect_timeout_s
         last = None
-        self._sock = None
         while time.monotonic() < deadline:            # the simulator may start a moment after us
             try:
                 self._sock = socket.create_connection((host, self.port), timeout=max(0.05, deadline - time.monotonic()))

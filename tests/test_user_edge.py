@@ -3,8 +3,8 @@
 One table of rows: CLI flags (argparse's own errors included), scenario TOML (unknown key, wrong type,
 bad value, not text), budget files, params files (run and replay), campaign specs, logs (empty,
 truncated, not a ULog, a directory), sensor streams, MAVLink signing key files, a ``--zenoh-listen``
-endpoint already taken (a loopback TCP port this test holds), a ``--px4-sim`` port that refuses, and an
-unresolvable ``--mavlink-out`` host for replay. Each row: exit code 2, stderr is exactly one line
+endpoint already taken (a loopback TCP port this test holds), a ``--px4-sim`` port that refuses or a host
+that does not resolve, and an unresolvable ``--mavlink-out`` host for replay. Each row: exit code 2, stderr is exactly one line
 starting ``kfsitl: error:`` and holding the row's keyword, no traceback, and no file left half-written
 (no temporary file in the out dir; for the rows checked before the run, no out dir at all). The rows
 of tests/test_cli_contract.py (unknown scenario / filter, --duration, --seed, --out, --json) are not
@@ -121,6 +121,8 @@ ROWS = [
                             "tcp/127.0.0.1:{taken}", *OUT], "127.0.0.1:{taken}: Address already in use", False),
     ("px4-sim-refused", [*RUN, "--links", "hil_tcp", "--px4-sim", "127.0.0.1:{refused}"],
      "cannot connect to the simulator at tcp 127.0.0.1:{refused}", False),
+    ("px4-sim-unresolvable", [*RUN, "--links", "hil_tcp", "--px4-sim", "no-such-host.invalid:4560"],
+     "cannot resolve host 'no-such-host.invalid'", False),
     ("replay-mavlink-out-unresolvable", ["replay", str(ULOG), "--mavlink-out", "udpout:no-such-host.invalid:14550",
                                          *OUT], "cannot resolve host 'no-such-host.invalid'", True),
 ]
