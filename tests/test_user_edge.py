@@ -3,12 +3,13 @@
 One table of rows: CLI flags (argparse's own errors included), scenario TOML (unknown key, wrong type,
 bad value, not text), budget files, params files (run and replay), campaign specs, logs (empty,
 truncated, not a ULog, a directory), sensor streams, MAVLink signing key files, a ``--zenoh-listen``
-endpoint already taken (a loopback TCP port this test holds), a ``--px4-sim`` port that refuses or a host
-that does not resolve, and an unresolvable ``--mavlink-out`` host for replay. Each row: exit code 2,
-stderr is exactly one line starting ``kfsitl: error:`` and holding the row's keyword, no traceback,
-and no file left half-written (no temporary file in the out dir; for the rows checked before the run, no out dir at all). The rows
-of tests/test_cli_contract.py (unknown scenario / filter, --duration, --seed, --out, --json) are not
-repeated here.
+endpoint already taken (a loopback TCP port this test holds), a ``--px4-sim`` port that refuses or a
+host that does not resolve, and an unresolvable ``--mavlink-out`` host for replay.
+
+Each row: exit code 2; stderr is exactly one line, starting ``kfsitl: error:`` and holding the row's
+keyword; no traceback; no file left half-written (no temporary file in the out dir, and for the rows
+checked before the run no out dir at all). The rows of tests/test_cli_contract.py (unknown scenario /
+filter, --duration, --seed, --out, --json) are not repeated here.
 """
 
 from __future__ import annotations
