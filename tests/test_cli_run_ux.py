@@ -167,9 +167,11 @@ def test_ctrl_c_writes_what_was_simulated(tmp_path):
                           "--out", str(tmp_path), *QUICK], cwd=ROOT, env=env,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        tlog = tmp_path / "telemetry.tlog"
+        from links.atomic_file import stale_temp_files
+
         deadline = time.monotonic() + 300
-        while not (tlog.is_file() and tlog.stat().st_size > 0):     # the loop has started
+        # the loop has started: the tlog (under its temporary name until the run closes it) is being written
+        while not any(f.stat().st_size > 0 for f in stale_temp_files(tmp_path, "telemetry.tlog")):
             assert p.poll() is None and time.monotonic() < deadline, "run ended or never started"
             time.sleep(0.2)
         time.sleep(3.0)
@@ -185,7 +187,7 @@ def test_ctrl_c_writes_what_was_simulated(tmp_path):
     assert rep["interrupted"] is True
     assert 1.0 <= rep["duration_s"] < 30.0
     rows = (tmp_path / "estimate.csv").read_text().splitlines()[1:]
-    assert len(rows) == round(rep["duration_s"] * 100)
+    assert len(rows) == round(rep["duration_s"] * 1e6) // 10_000     # stopped at a tick: the 10 ms rows up to it
     assert (tmp_path / "truth.csv").is_file() and (tmp_path / "params.txt").is_file()
     assert "(interrupted)" in stdout
 

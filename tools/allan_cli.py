@@ -21,6 +21,8 @@ import json
 import math
 from pathlib import Path
 
+from links.atomic_file import write_text as atomic_text
+
 MAX_HOURS = 24.0
 
 
@@ -231,7 +233,7 @@ def run_allan_file(file: str, json_path: str | None, plot_path: str | None, from
     rep["plot"] = str(plot_allan(rep, plot))
     print_file_report(rep)
     if json_path is not None:
-        Path(json_path).write_text(json.dumps(rep, indent=2) + "\n")
+        atomic_text(json_path, json.dumps(rep, indent=2) + "\n")
     return 0
 
 
@@ -252,7 +254,7 @@ def run_allan(profile: str, hours: float, json_path: str | None, seed: int = 1, 
         raise AllanInputError(f"kfsitl allan needs allantools (pip install allantools): {e}") from None
     print_report(rep)
     if json_path is not None:
-        Path(json_path).write_text(json.dumps(rep, indent=2) + "\n")
+        atomic_text(json_path, json.dumps(rep, indent=2) + "\n")
     return 0
 
 

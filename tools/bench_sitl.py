@@ -20,7 +20,9 @@ import json
 import tempfile
 from pathlib import Path
 
-from tools.cli_common import EXIT_INTERRUPTED
+from links.atomic_file import write_text as atomic_text
+from tools.cli_common import EXIT_INTERRUPTED, EXIT_TERMINATED
+from tools.interrupt import SignalAbort
 from tools.run_cli import run_command
 
 CASES = (("default", []), ("hil", ["--links", "hil"]))
@@ -31,8 +33,8 @@ def _one(name: str, extra: list[str], duration_s: float, scenario: str) -> dict:
         with contextlib.redirect_stdout(io.StringIO()):     # the run's own summary is not the bench's output
             rc = run_command(["--scenario", scenario, "--duration", f"{duration_s:g}", "--out", d, "--quiet",
                               *extra])
-        if rc == EXIT_INTERRUPTED:          # Ctrl-C ended the run early: its figures are not the bench's
-            raise KeyboardInterrupt
+        if rc in (EXIT_INTERRUPTED, EXIT_TERMINATED):   # a signal ended the run early: not the bench's figures
+            raise SignalAbort(rc - 128)
         if rc != 0:
             raise RuntimeError(f"bench sitl case {name}: kfsitl run exited {rc}")
         rep = json.loads((Path(d) / "report.json").read_text())
@@ -57,7 +59,7 @@ def run_bench_sitl(json_path: str | None, quick: bool = False, scenario: str = "
             bar.update(len(cases), sim_s=len(cases) * duration_s)
             _print_case(name, c)
     if json_path:
-        Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
+        atomic_text(json_path, json.dumps({"cases": cases}, indent=2) + "\n")
     return 0
 
 

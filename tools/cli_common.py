@@ -13,7 +13,8 @@ import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
-EXIT_INTERRUPTED = 130
+EXIT_INTERRUPTED = 130          # 128 + SIGINT (tools/interrupt.py)
+EXIT_TERMINATED = 143           # 128 + SIGTERM
 
 
 class UsageError(Exception):
@@ -43,11 +44,10 @@ def seed_arg(s: str) -> int:
 
 
 class Parser(argparse.ArgumentParser):
-    """argparse with a one-line usage hint before the one error line (no wrapped usage block)."""
+    """argparse whose errors are the CLI's one line, ``kfsitl: error: ...``, pointing at the help (no usage block)."""
 
     def error(self, message):
-        self.exit(EXIT_USAGE, f"usage: {self.prog} [options]  (see {self.prog} --help)\n"
-                              f"{self.prog}: error: {message}\n")
+        self.exit(EXIT_USAGE, f"kfsitl: error: {message} (see {self.prog} --help)\n")
 
 
 def prepare_out(path: Path) -> Path:
@@ -72,12 +72,18 @@ def check_out_file(path: str | None, flag: str) -> None:
 
 
 def guarded(command, *args) -> int:
-    """``command(*args)``'s exit code; a UsageError → one error line and 2, Ctrl-C → 130."""
+    """``command(*args)``'s exit code; a UsageError → one error line and 2, Ctrl-C → 130, an aborting
+    SIGTERM (tools/interrupt.SignalAbort) → 143."""
+    from tools.interrupt import SignalAbort
+
     try:
         return command(*args)
     except UsageError as e:
         print(f"kfsitl: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except SignalAbort as e:
+        print(f"kfsitl: interrupted ({e})", file=sys.stderr)
+        return e.exit_code
     except KeyboardInterrupt:
         print("kfsitl: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from links.atomic_file import write_text
 from tools.html_data import ReportInputError
 
 REPORT_FILE = "report.html"
@@ -68,9 +69,7 @@ def _write(out_dir: Path, context: dict) -> Path:
     context.setdefault("files", sorted(p.name for p in d.iterdir() if p.is_file() and p.name != REPORT_FILE))
     html = render(context)
     path = d / REPORT_FILE
-    tmp = d / f".{REPORT_FILE}.tmp"
-    tmp.write_text(html, encoding="utf-8")
-    tmp.replace(path)                  # a reader never sees half a page
+    write_text(path, html)             # atomic (temp file + rename): a reader never sees half a page
     return path
 
 

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from links.atomic_file import write_text
+
 NEES_FILE = "nees.csv"
 TIMING_FILE = "timing.json"
 DATA_FILES = (NEES_FILE, TIMING_FILE)
@@ -71,6 +73,6 @@ def write_run_data(res, out_dir: Path) -> list[str]:
                                       "latency_ms": dict(b.latency_ms), "frame": dict(b.frame)}
     doc = {"target_scale": cfg.target_scale, "tasks": task_histograms(res.raw.get("task_ns") or {}, cfg.target_scale),
            "budgets": budgets}
-    (out_dir / TIMING_FILE).write_text(json.dumps(_clean(doc), allow_nan=False) + "\n")
+    write_text(out_dir / TIMING_FILE, json.dumps(_clean(doc), allow_nan=False) + "\n")
     written.append(TIMING_FILE)
     return written

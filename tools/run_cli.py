@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from tools.cli_common import EXIT_INTERRUPTED, Parser, UsageError, guarded, positive_float, prepare_out, seed_arg
+from tools.cli_common import Parser, UsageError, guarded, positive_float, prepare_out, seed_arg
 
 
 def add_run_parser(sub, filters: dict) -> None:
@@ -102,14 +102,17 @@ def _zenoh_settings(args) -> dict:
     """RunConfig's zenoh fields from the flags; a bad endpoint or vehicle name is a UsageError."""
     from links.zenoh_link import DEFAULT_LISTEN, ZenohError, check_vehicle, parse_endpoint
 
+    try:
+        vehicle = check_vehicle(args.zenoh_vehicle)    # also the zenoh sensor link's keys (--links zenoh)
+    except ZenohError as e:
+        raise UsageError(str(e)) from None
     if args.zenoh == "none":
         if args.zenoh_listen or args.zenoh_connect:
             raise UsageError("--zenoh none cannot be combined with --zenoh-listen or --zenoh-connect")
-        return {}
+        return {"zenoh_vehicle": vehicle}
     try:
         listen = [parse_endpoint(args.zenoh_listen or DEFAULT_LISTEN, "--zenoh-listen")]
         connect = [parse_endpoint(args.zenoh_connect, "--zenoh-connect")] if args.zenoh_connect else None
-        vehicle = check_vehicle(args.zenoh_vehicle)
     except ZenohError as e:
         raise UsageError(str(e)) from None
     return {"zenoh_listen": listen, "zenoh_connect": connect, "zenoh_vehicle": vehicle,
@@ -144,6 +147,14 @@ def _check_smooth(args, sc: dict) -> None:
 
 
 def cmd_run(args) -> int:
+    """``kfsitl run``; SIGINT / SIGTERM stop the loop at the next tick (exit 130 / 143, tools/interrupt.py)."""
+    from tools.interrupt import StopOnSignal
+
+    with StopOnSignal() as ctrl_c:
+        return _cmd_run(args, ctrl_c)
+
+
+def _cmd_run(args, ctrl_c) -> int:
     wall_start = time.perf_counter()
     from hil.scenario import ScenarioError, load_scenario, resolve_seed
     from links.mavlink_out import MavlinkUrlError
@@ -170,13 +181,11 @@ def cmd_run(args) -> int:
 
     from firmware_sim.budgets import load_budgets
     from hil.run import RunConfig, run
-    from tools.interrupt import StopOnCtrlC
     from tools.progress import ProgressBar, bar_enabled
     from tools.report import write_outputs
 
     total_s = stream.duration_s if stream is not None else float(args.duration or sc["duration_s"])
     bar = ProgressBar("simulating", total_s, enabled=bar_enabled(args.quiet))   # tools/progress.py
-    ctrl_c = StopOnCtrlC()
     cfg = RunConfig(scenario=sc, filter=args.filter, dtype=args.dtype, seed=seed,
                     duration_s=args.duration if stream is None else stream.duration_s, out_dir=out,
                     realtime=args.realtime, mavlink_out=url,
@@ -197,7 +206,7 @@ def cmd_run(args) -> int:
 
     warm_kernels(args.filter, args.dtype, quiet=args.quiet)     # first-use compile: visible, not in "start-up"
     try:
-        with ctrl_c, bar:
+        with bar:
             res = run(cfg)
     except (ZenohError, LinkSetupError, ScenarioError, MavlinkUrlError) as e:
         raise UsageError(str(e)) from None
@@ -208,7 +217,7 @@ def cmd_run(args) -> int:
             res.raw["smoothed"] = smooth_run(res)
         except ValueError as e:
             raise UsageError(f"--smooth: {e}") from None
-    rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=ctrl_c.stopped)
+    rep = write_outputs(res, out, wall_start, seed_source=seed_source, interrupted=res.stopped_early)
     from tools.html_report import write_run_report
     from tools.report_data import write_run_data
 
@@ -219,10 +228,10 @@ def cmd_run(args) -> int:
         note = (rep.get("links", {}).get("zenoh") or {}).get("note")
         if note:
             print(f"kfsitl: note: zenoh: {note}", file=sys.stderr)
-    if ctrl_c.stopped:
-        print(f"kfsitl: interrupted: {rep['duration_s']:.1f} s simulated; the outputs in {out}/ cover that part",
-              file=sys.stderr)
-        return EXIT_INTERRUPTED
+    if ctrl_c.stopped:          # a signal during the loop (or while the outputs were written: they are complete)
+        print(f"kfsitl: interrupted ({ctrl_c.signame}): {rep['duration_s']:.1f} s simulated; the outputs in {out}/ "
+              f"cover that part", file=sys.stderr)
+        return ctrl_c.exit_code
     return 0
 
 
