@@ -27,8 +27,10 @@ import pytest
 
 from tests.conftest import ROOT, SHARED_DATA
 
-RUN_FILES = {"report.json", "estimate.csv", "truth.csv", "telemetry.tlog", "params.txt"}
-REPLAY_FILES = {"compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog", "params.txt"}
+RUN_FILES = {"report.json", "estimate.csv", "truth.csv", "telemetry.tlog", "params.txt",
+             "nees.csv", "timing.json", "report.html"}
+REPLAY_FILES = {"compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog", "params.txt",
+                "report.html"}
 REPLAY_LOG = SHARED_DATA / "ulog" / "pyulog_sample_auavx21_2016.ulg"      # 69 s of log
 
 
@@ -163,6 +165,12 @@ def _check_params(path: Path) -> None:
     assert len(read_param_file(str(path), specs_for("eskf"))) > 5
 
 
+def _check_page(out: Path) -> None:
+    """report.html is whole: written after the other files, it ends with the page's last tag."""
+    page = (out / "report.html").read_text(encoding="utf-8")
+    assert page.rstrip().endswith("</html>")
+
+
 def _no_temporary_files(out: Path, expected: set) -> None:
     names = {p.name for p in out.iterdir()}
     assert names == expected, f"left: {sorted(names - expected)}, missing: {sorted(expected - names)}"
@@ -226,6 +234,10 @@ def test_a_signalled_run_stops_and_every_output_file_is_complete(tmp_path, sig, 
     assert np.all(np.isfinite(est[-1]))                   # aligned and published to the last row
     _check_tlog(out / "telemetry.tlog", reached_us)
     _check_params(out / "params.txt")
+    _check_page(out)
+    json.loads((out / "timing.json").read_text())
+    nees = np.genfromtxt(out / "nees.csv", delimiter=",", names=True)
+    assert nees.size > 0 and nees["t_us"][-1] <= reached_us
 
 
 @pytest.mark.skipif(not REPLAY_LOG.is_file(), reason=f"the shared PX4 log {REPLAY_LOG} is not on this machine")
@@ -237,6 +249,7 @@ def test_a_signalled_replay_stops_and_every_output_file_is_complete(tmp_path, si
     assert rc == code, stderr
     assert "Traceback" not in stderr and f"interrupted ({signal.Signals(sig).name})" in stderr
     _no_temporary_files(out, REPLAY_FILES)
+    _check_page(out)
     cmp = json.loads((out / "compare.json").read_text())
     assert cmp["interrupted"] is True
     reached_s, requested_s = cmp["sim_time_reached_s"], cmp["sim_time_requested_s"]
