@@ -51,9 +51,9 @@ Reception (:class:`TransferReceiver`) follows libcanard's rules with explicit co
 * ``duplicate``: a frame identical to the previous one of the transfer (CAN's rare double reception), which is
   ignored while the transfer goes on; or a start frame repeating the transfer ID just completed within the
   transfer-ID timeout, which is ignored;
-* ``malformed``: an empty frame, a multi-frame start too short to hold the CRC, a transfer longer than the
-  type allows, or a payload that does not decode; ``unknown``: a data type this codec does not know;
-  ``unsupported``: service or anonymous frames;
+* ``malformed``: an identifier beyond 29 bits, an empty frame, a multi-frame start too short to hold the CRC,
+  a transfer longer than the type allows, or a payload that does not decode; ``unknown``: a data type this
+  codec does not know; ``unsupported``: service or anonymous frames;
 * payload decoders return None on any inconsistency (bad length, array length beyond its maximum).
 
 A single-frame transfer has no transfer CRC: on a real bus only CAN's CRC-15 protects it (modelled in
@@ -569,8 +569,9 @@ class TransferReceiver:
 
     ``feed(t_us, can_id, data)`` returns ``(dtid, source_node_id, priority, payload)`` when a transfer
     completes, else None. ``errors`` counts every rejection by kind; ``rejected`` is their sum. It never raises
-    on any frame content (``can_id`` is masked to 29 bits). ``tid_timeout_us`` bounds how long a completed
-    transfer ID blocks a repeat, and how long a transfer may stay incomplete (libcanard uses 2 s)."""
+    on any frame content (a ``can_id`` beyond 29 bits is ``malformed``, not masked). ``tid_timeout_us`` bounds
+    how long a completed transfer ID blocks a repeat, and how long a transfer may stay incomplete (libcanard
+    uses 2 s)."""
 
     def __init__(self, tid_timeout_us: int = 2_000_000, types: dict | None = None):
         self.tid_timeout_us = int(tid_timeout_us)
@@ -626,7 +627,9 @@ class TransferReceiver:
         if n == 0 or n > 8:
             self._err("malformed")
             return None
-        can_id &= 0x1FFFFFFF
+        if can_id >> 29:                          # not a 29-bit identifier (SocketCAN's RTR/ERR flag bits)
+            self._err("malformed")
+            return None
         if can_id & 0x80 or not (can_id & 0x7F):
             self._err("unsupported")
             return None

@@ -38,8 +38,12 @@ Time order
     Everything runs on the simulation clock: same seed, same calls, same bytes and arrivals.
 
 ``stats`` (report.json ``links``): ``sent`` messages, ``delivered`` messages decoded, ``dropped`` (channel
-loss), ``corrupted`` (frames with flipped bits), ``rejected`` (parser bad data), ``retransmitted`` (0: no
-retransmission on this link), ``late`` (arrived after ``deadline_us``); ``samples`` counts samples per kind.
+loss), ``corrupted`` (frames with flipped bits), ``rejected`` (parser bad data, frames of other types, and
+HIL_SENSOR / HIL_GPS frames with a good CRC but a payload length beyond the message or an unknown incompat
+flag: pymavlink would accept those, ``links.mavlink_frame``; and a ``time_usec`` beyond int64 µs, which no
+sample time can be; ``summary()["refused"]`` counts them by rule),
+``retransmitted`` (0: no retransmission on this link), ``late`` (arrived after ``deadline_us``); ``samples``
+counts samples per kind.
 
 Imports: stdlib, numpy, pymavlink and ``links`` only.
 """
@@ -54,6 +58,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .channel import Channel, ChannelConfig
 from .mavlink_fast import FrameEncoder, x25_crc
+from .mavlink_frame import BAD_INCOMPAT, BAD_LENGTH, frame_error
 from .messages import BaroSample, GnssFix, ImuSample, MagSample
 from .ports import SharedLink
 
@@ -70,6 +75,8 @@ _ORDER = {ImuSample: 0, MagSample: 1, BaroSample: 2, GnssFix: 3}
 _NAN = float("nan")
 _F32_MAX = 3.4028234663852886e38
 _NEVER = 1 << 62
+_T_MAX = (1 << 63) - 1           # time_usec is uint64 on the wire; our times are int64 µs
+BAD_TIME = "bad_time"
 _STAT_KEYS = ("sent", "delivered", "dropped", "corrupted", "rejected", "retransmitted", "late")
 _HIL_SENSOR_ID = mavlink2.MAVLINK_MSG_ID_HIL_SENSOR
 _HIL_GPS_ID = mavlink2.MAVLINK_MSG_ID_HIL_GPS
@@ -131,6 +138,8 @@ class HilLink(SharedLink):
         self.messages = {"HIL_SENSOR": 0, "HIL_GPS": 0}
         self.bytes_sent = 0
         self.on_other = None              # callable(msg) -> bool: takes a valid frame of another type (hil_tcp)
+        # good CRC, broken frame rule, or a time beyond int64 µs (counted in ``rejected`` too)
+        self.refused = {BAD_LENGTH: 0, BAD_INCOMPAT: 0, BAD_TIME: 0}
 
     # ---------------- interface ----------------
     def send(self, t_send_us: int, msg) -> None:
@@ -169,7 +178,8 @@ class HilLink(SharedLink):
     def summary(self) -> dict:
         return {"stats": dict(self.stats), "samples": {k: dict(v) for k, v in self.samples.items()},
                 "messages": dict(self.messages), "bytes": self.bytes_sent,
-                "parser_errors": self._dec.total_receive_errors, "channel": dict(self.channel.stats)}
+                "parser_errors": self._dec.total_receive_errors, "refused": dict(self.refused),
+                "channel": dict(self.channel.stats)}
 
     # ---------------- sending side ----------------
     def _flush(self, t_now: int) -> None:
@@ -319,11 +329,14 @@ class HilLink(SharedLink):
                 spec = _DEC.get(mid)
                 if spec is not None and (data[-2] | (data[-1] << 8)) == x25_crc(data[1:-2], spec[2]):
                     st, size, _ = spec
+                    if not 1 <= data[1] <= size:       # a length pymavlink would pad or cut: refused
+                        self._refuse(BAD_LENGTH)
+                        continue
                     payload = data[10:-2]
                     if len(payload) < size:
                         payload = payload + bytes(size - len(payload))
                     dec.total_packets_received += 1
-                    vals = st.unpack(payload[:size])
+                    vals = st.unpack(payload)
                     if mid == _HIL_SENSOR_ID:
                         on_sensor(vals, t_arr)
                     else:
@@ -349,6 +362,11 @@ class HilLink(SharedLink):
     def _on_message(self, m, t_arr: int) -> None:
         """A message from pymavlink's parser: HIL_SENSOR / HIL_GPS go on as wire-order field tuples."""
         mid = m.get_msgId()
+        if mid in _DEC:
+            rule = frame_error(m.get_msgbuf())
+            if rule is not None:
+                self._refuse(rule)
+                return
         if mid == _HIL_SENSOR_ID:
             self._on_sensor(tuple(getattr(m, k) for k in _SensorMsg.ordered_fieldnames), t_arr)
         elif mid == _HIL_GPS_ID:
@@ -358,11 +376,19 @@ class HilLink(SharedLink):
                 return
             self.stats["rejected"] += 1
 
+    def _refuse(self, rule: str) -> None:
+        """A HIL_SENSOR / HIL_GPS frame with a good CRC that breaks a frame rule (``links.mavlink_frame``)."""
+        self.stats["rejected"] += 1
+        self.refused[rule] += 1
+
     def _on_sensor(self, v: tuple, t_arr: int) -> None:
         """HIL_SENSOR fields in wire order: time_usec, acc xyz, gyro xyz, mag xyz, abs_pressure,
         diff_pressure, pressure_alt, temperature, fields_updated, id."""
-        self.stats["delivered"] += 1
         t = v[0]
+        if t > _T_MAX:
+            self._refuse(BAD_TIME)
+            return
+        self.stats["delivered"] += 1
         bits = v[14]
         self._rx_n += 1
         n = self._rx_n
@@ -383,6 +409,9 @@ class HilLink(SharedLink):
     def _on_gps(self, v: tuple, t_arr: int) -> None:
         """HIL_GPS fields in wire order: time_usec, lat, lon, alt, eph, epv, vel, vn, ve, vd, cog, fix_type,
         satellites_visible, id, yaw."""
+        if v[0] > _T_MAX:
+            self._refuse(BAD_TIME)
+            return
         self.stats["delivered"] += 1
         self._rx_n += 1
         h = v[4] * 0.01 if v[4] != 65535 else _NAN

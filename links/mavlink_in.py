@@ -14,6 +14,9 @@ Counting (``stats``, a dict updated in place; nothing here ever raises on bad in
     ``accepted``          frames decoded and returned,
     ``bad_crc``           CRC mismatch (a corrupt frame, or a message whose CRC extra we do not know),
     ``malformed``         length or prefix errors, bytes between frames that are not a frame,
+    ``bad_length``        a known message whose declared payload length is 0 or beyond its wire size
+                          (pymavlink would pad or cut it; ``links.mavlink_frame``),
+    ``bad_incompat``      a MAVLink 2 frame with an incompat flag we do not know (the spec: drop it),
     ``unknown``           a valid frame of a message id outside the ``common`` dialect (not returned),
     ``rejected_unsigned`` signing on, the frame carries no signature (MAVLink 1 frames included),
     ``rejected_bad_signature`` signing on, the signature is wrong (other key) or its timestamp is stale or
@@ -29,6 +32,8 @@ Imports: the standard library and pymavlink only (``links`` layer contract).
 from __future__ import annotations
 
 from pymavlink.dialects.v20 import common as mavlink2
+
+from .mavlink_frame import frame_error
 
 __all__ = ["MavlinkIn", "split_frames"]
 
@@ -84,7 +89,8 @@ class MavlinkIn:
         self._dec = mavlink2.MAVLink(None, srcSystem=out.system_id, srcComponent=out.component_id)
         self._dec.signing = out.mav.signing
         self.stats: dict[str, int] = {
-            "frames": 0, "accepted": 0, "bad_crc": 0, "malformed": 0, "unknown": 0,
+            "frames": 0, "accepted": 0, "bad_crc": 0, "malformed": 0, "unknown": 0, "bad_length": 0,
+            "bad_incompat": 0,
             "rejected_unsigned": 0, "rejected_bad_signature": 0, "signed_accepted": 0,
         }
 
@@ -104,6 +110,10 @@ class MavlinkIn:
         for frame in frames:
             stats["frames"] += 1
             signed = frame[0] == _V2 and bool(frame[2] & _IFLAG_SIGNED)
+            rule = frame_error(frame)
+            if rule is not None:
+                stats[rule] += 1
+                continue
             try:
                 msg = self._dec.decode(bytearray(frame))
             except mavlink2.MAVError as exc:

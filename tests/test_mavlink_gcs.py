@@ -613,7 +613,8 @@ def test_every_one_and_two_bit_flip_of_an_inbound_frame_is_rejected():
     accepted = [v for v in variants if inp.decode_datagram(flipped(*v))]
     assert accepted == []
     s = inp.stats
-    assert s["accepted"] == 1 and s["bad_crc"] + s["malformed"] + s["unknown"] >= len(variants)
+    refused = s["bad_crc"] + s["malformed"] + s["unknown"] + s["bad_length"] + s["bad_incompat"]
+    assert s["accepted"] == 1 and refused >= len(variants)
     out.close()
 
 
