@@ -16,7 +16,9 @@ Scheduler task table (fixed order; every task runs at the tick it is due, see fi
     housekeeping 1 Hz   numeric health of the filter
     health       10 Hz  sensor health flags (SYS_STATUS, EKF_STATUS_REPORT)
     zenoh        50 Hz  state out (only with a zenoh session)
-    gcs          50 Hz  inbound ground-station messages (params, commands, missions, FTP)
+    gcs          50 Hz  ground-station output: queued PARAM_VALUEs, STATUSTEXT of health transitions
+    gcs_in       50 Hz  inbound ground-station messages (params, commands, missions, FTP), offset 10 ms,
+                        bounded per poll (a flood's excess is dropped, counted; tests/test_gcs_flood.py)
 
 The harness drives it: ``start(t0_us)``, then ``tick(t_us)`` (the scheduler's own bound method, no extra
 call per tick) at every 1 ms; ``pace(t_us)`` in real time. It reads the published state by ``snapshot()``
@@ -58,6 +60,7 @@ from .tuning import Tuning, resolve
 __all__ = ["SNAP", "SNAP_LEN", "Firmware", "FirmwareConfig"]
 
 TICK_US = 1000
+GCS_IN_OFFSET_US = 10_000
 STATE_LOG_FILTERS = ("eskf", "eskf15", "iekf", "ukfm")   # filters with an x, P for NEES (StateLog)
 INPUT_LOG_FILTERS = ("eskf", "eskf15")                   # filters the RTS replay (tools/smooth.py) can replay
 
@@ -169,7 +172,9 @@ class Firmware:
                                            cfg.zenoh_fallback)
             self._publish_state = self.state_out.pub.publish
             sched.add("zenoh", STATE_RATE_HZ, self.state_out_task)
-        sched.add("gcs", 50, self.gcs.poll)
+        sched.add("gcs", 50, self.gcs.poll_outbound)
+        # inbound on the ticks 10 ms apart: a 50 Hz slot at offset 10 ms never meets the 10 Hz / 1 Hz tasks
+        sched.add("gcs_in", 50, self.gcs.poll_inbound, offset_us=GCS_IN_OFFSET_US)
         if cfg.budgets is not None:
             cfg.budgets.check_task_names(sched.task_names)
         budgets_us = cfg.budgets.tasks_us if cfg.budgets is not None else {}

@@ -1,8 +1,11 @@
 """Ground-station handshake: parameters, commands, TIMESYNC, mission, AUTOPILOT_VERSION, STATUSTEXT events.
 
-``Gcs.poll(t_us)`` is a scheduler task (50 Hz). Each call does bounded work: it decodes at most
-``MavlinkIn.max_datagrams`` datagrams, answers them, sends at most ``PARAMS_PER_POLL`` queued
-PARAM_VALUEs of a PARAM_REQUEST_LIST, and turns new health transitions into STATUSTEXT.
+Two scheduler tasks (50 Hz each), both with bounded work. ``Gcs.poll_inbound(t_us)`` (task ``gcs_in``)
+decodes at most ``MavlinkIn.max_frames`` frames (from at most ``MavlinkIn.max_datagrams`` datagrams; a
+flood's excess is dropped and counted, links/mavlink_in.py) and answers them within ``POLL_BUDGET_NS`` of
+host time (the rest dropped, counted in ``dropped_busy``; inbound input is non-deterministic anyway).
+``Gcs.poll_outbound(t_us)`` (task ``gcs``) sends at most ``PARAMS_PER_POLL`` queued PARAM_VALUEs of a
+PARAM_REQUEST_LIST and turns new health transitions into STATUSTEXT. ``Gcs.poll`` does both.
 
 Protocol choices (documented for ground-station authors)
     * Messages addressed to another system (``target_system`` not 0 and not ours) are ignored;
@@ -33,6 +36,7 @@ peer nothing arrives and the lockstep output is byte-identical.
 from __future__ import annotations
 
 import math
+import time
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -48,6 +52,9 @@ from .health import (
 from .mav_params import MAV_PARAM_TYPE_REAL32, ParamError
 
 PARAMS_PER_POLL = 8
+# host time one poll may spend decoding and answering (the first message is always answered): with
+# MavlinkIn's frame cap, a flood costs one poll ~0.2-0.3 ms of its 1 ms frame (tests/test_gcs_flood.py)
+POLL_BUDGET_NS = 150_000
 CAPABILITIES = (mavlink2.MAV_PROTOCOL_CAPABILITY_MAVLINK2 | mavlink2.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
                 | mavlink2.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
 FLIGHT_SW_VERSION = (0 << 24) | (1 << 16) | (0 << 8) | 0   # 0.1.0, FIRMWARE_VERSION_TYPE_DEV (0)
@@ -87,6 +94,7 @@ class Gcs:
             "handled": 0, "ignored": 0, "not_for_us": 0, "commands": 0, "commands_unsupported": 0,
             "param_values_sent": 0, "param_sets": 0, "param_sets_rejected": 0, "param_unknown": 0,
             "timesync": 0, "statustext": 0, "gcs_heartbeats": 0, "handler_errors": 0, "ftp_requests": 0,
+            "dropped_busy": 0,
         }
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat, "PARAM_REQUEST_LIST": self._on_param_list,
@@ -97,9 +105,26 @@ class Gcs:
 
     # ---------------------------------------------------------------- the 50 Hz task
     def poll(self, t_us: int) -> None:
+        """Both halves at once (tests, tools): answer what arrived, then the queued and event output."""
+        self.poll_inbound(t_us)
+        self.poll_outbound(t_us)
+
+    def poll_inbound(self, t_us: int) -> None:
+        """Decode and answer inbound messages, bounded (frame cap, ``POLL_BUDGET_NS``). The firmware runs it
+        as its own task (``gcs_in``) on ticks apart from the 10 Hz / 1 Hz tasks' (see firmware.py), so a
+        flood's bounded cost never lands on the frames that are already the heaviest."""
         if self.inp is not None:
-            for msg in self.inp.poll():
+            t_stop_ns = time.perf_counter_ns() + POLL_BUDGET_NS
+            msgs = self.inp.poll()
+            for k, msg in enumerate(msgs):
+                if k and time.perf_counter_ns() > t_stop_ns:
+                    # a flood: what this poll cannot answer within its budget is dropped, counted
+                    self.stats["dropped_busy"] += len(msgs) - k
+                    break
                 self.handle(msg, t_us)
+
+    def poll_outbound(self, t_us: int) -> None:
+        """Queued PARAM_VALUEs (``PARAMS_PER_POLL``) and STATUSTEXT of new health transitions and events."""
         n = min(PARAMS_PER_POLL, len(self._param_queue))
         if n:
             for i in self._param_queue[:n]:

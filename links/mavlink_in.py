@@ -21,7 +21,11 @@ Counting (``stats``, a dict updated in place; nothing here ever raises on bad in
     ``rejected_unsigned`` signing on, the frame carries no signature (MAVLink 1 frames included),
     ``rejected_bad_signature`` signing on, the signature is wrong (other key) or its timestamp is stale or
                           replayed,
-    ``signed_accepted``   signing on, signature valid.
+    ``signed_accepted``   signing on, signature valid,
+    ``dropped_overload``  frames of datagrams already read that were not decoded because the poll had
+                          reached ``max_frames_per_poll`` (a flood); datagrams not read wait in the socket
+                          buffer for the next poll (the kernel drops what overflows it),
+    ``polls_capped``      polls that reached the cap, ``max_frames_in_poll`` the most frames one poll decoded.
 
 Input from an external peer makes a run non-deterministic by nature (what arrives, and when, depends on
 the peer and the host); lockstep runs without a peer receive nothing and stay byte-identical.
@@ -35,8 +39,13 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from .mavlink_frame import frame_error
 
-__all__ = ["MavlinkIn", "split_frames"]
+__all__ = ["MAX_DATAGRAMS_PER_POLL", "MAX_FRAMES_PER_POLL", "MavlinkIn", "split_frames"]
 
+# Work per poll (the GCS task runs at 50 Hz inside the 1 kHz frame): decoding and answering one message
+# costs ~30-100 us on a busy host, so 8 frames per poll (400 messages/s, far above what a ground station
+# sends) keep a flood's cost per poll under a millisecond frame; the rest waits or is dropped, counted.
+MAX_DATAGRAMS_PER_POLL = 8
+MAX_FRAMES_PER_POLL = 4
 _V1 = 0xFE
 _V2 = 0xFD
 _IFLAG_SIGNED = 0x01
@@ -81,9 +90,11 @@ def split_frames(data: bytes) -> tuple[list[bytes], int]:
 class MavlinkIn:
     """Inbound side of one MAVLink link; see the module docstring for the counters."""
 
-    def __init__(self, out, max_datagrams_per_poll: int = 16):
+    def __init__(self, out, max_datagrams_per_poll: int = MAX_DATAGRAMS_PER_POLL,
+                 max_frames_per_poll: int = MAX_FRAMES_PER_POLL):
         self.out = out
         self.max_datagrams = int(max_datagrams_per_poll)
+        self.max_frames = int(max_frames_per_poll)
         self.signing = bool(getattr(out, "signing", False))
         # its own decoder (no partial-frame state shared with anyone), sharing the encoder's signing state
         self._dec = mavlink2.MAVLink(None, srcSystem=out.system_id, srcComponent=out.component_id)
@@ -92,20 +103,36 @@ class MavlinkIn:
             "frames": 0, "accepted": 0, "bad_crc": 0, "malformed": 0, "unknown": 0, "bad_length": 0,
             "bad_incompat": 0,
             "rejected_unsigned": 0, "rejected_bad_signature": 0, "signed_accepted": 0,
+            "dropped_overload": 0, "polls_capped": 0, "max_frames_in_poll": 0,
         }
 
     def poll(self) -> list:
-        """Decode what is waiting (at most ``max_datagrams_per_poll`` datagrams) into pymavlink messages."""
+        """Decode what is waiting into pymavlink messages, with bounded work: at most ``max_datagrams``
+        datagrams read and ``max_frames`` frames decoded (frames beyond that in the datagrams read are
+        dropped and counted in ``dropped_overload``; unread datagrams wait in the socket's buffer)."""
         msgs: list = []
+        stats = self.stats
+        left = self.max_frames
         for data in self.out.recv_datagrams(self.max_datagrams):
-            msgs.extend(self.decode_datagram(data))
+            before = stats["frames"]
+            msgs.extend(self.decode_datagram(data, left))
+            left -= stats["frames"] - before
+        used = self.max_frames - left
+        if left <= 0:
+            stats["polls_capped"] += 1
+        if used > stats["max_frames_in_poll"]:
+            stats["max_frames_in_poll"] = used
         return msgs
 
-    def decode_datagram(self, data: bytes) -> list:
-        """Frames of one datagram that pass the CRC (and the signature when signing is on)."""
+    def decode_datagram(self, data: bytes, max_frames: int | None = None) -> list:
+        """Frames of one datagram that pass the CRC (and the signature when signing is on); with
+        ``max_frames``, only that many are looked at and the rest counted in ``dropped_overload``."""
         stats = self.stats
         frames, junk = split_frames(bytes(data))
         stats["malformed"] += junk
+        if max_frames is not None and len(frames) > max_frames:
+            stats["dropped_overload"] += len(frames) - max(max_frames, 0)
+            frames = frames[:max(max_frames, 0)]
         out = []
         for frame in frames:
             stats["frames"] += 1
