@@ -11,10 +11,13 @@ Protocol choices (documented for ground-station authors)
     * Messages addressed to another system (``target_system`` not 0 and not ours) are ignored;
       everything we send back is addressed to the sender.
     * Parameters: the estimator tunables of ``mav_params`` (REAL32, C-cast encoding declared in
-      AUTOPILOT_VERSION ``capabilities``). PARAM_SET is range-checked and applied live; accepted or not,
-      it is answered with one PARAM_VALUE holding the value now in force (so a rejected set returns the
-      old value), and a rejection also gets a STATUSTEXT warning with the reason. An unknown name gets no
-      PARAM_VALUE (as the parameter protocol says) but is counted.
+      AUTOPILOT_VERSION ``capabilities``). PARAM_SET is type-checked (``param_type`` must be REAL32, as PX4
+      insists on the declared type), range-checked (NaN and ±inf always fail) and applied live; accepted or
+      not, it is answered with one PARAM_VALUE holding the value now in force (so a rejected set returns
+      the old value and a station's retry loop ends; PX4 sends nothing on a type mismatch), and a
+      rejection also gets a STATUSTEXT warning naming the parameter and the reason. An unknown name gets
+      no PARAM_VALUE (as the parameter protocol says), a STATUSTEXT naming it (as PX4's "unknown param"),
+      and is counted.
     * Commands (COMMAND_LONG and COMMAND_INT alike) are all answered with COMMAND_ACK:
       SET_MESSAGE_INTERVAL / GET_MESSAGE_INTERVAL (streamed messages only, else DENIED),
       REQUEST_MESSAGE (AUTOPILOT_VERSION, or any streamed message: sent once, TEMPORARILY_REJECTED while
@@ -49,7 +52,7 @@ from .health import (
     SENSOR_STALE,
     SENSOR_TIMEOUT,
 )
-from .mav_params import MAV_PARAM_TYPE_REAL32, ParamError
+from .mav_params import MAV_PARAM_TYPE_REAL32, ParamError, f32
 
 PARAMS_PER_POLL = 8
 # host time one poll may spend decoding and answering (the first message is always answered): with
@@ -94,7 +97,7 @@ class Gcs:
             "handled": 0, "ignored": 0, "not_for_us": 0, "commands": 0, "commands_unsupported": 0,
             "param_values_sent": 0, "param_sets": 0, "param_sets_rejected": 0, "param_unknown": 0,
             "timesync": 0, "statustext": 0, "gcs_heartbeats": 0, "handler_errors": 0, "ftp_requests": 0,
-            "dropped_busy": 0,
+            "dropped_busy": 0, "param_type_mismatch": 0,
         }
         self._handlers = {
             "HEARTBEAT": self._on_heartbeat, "PARAM_REQUEST_LIST": self._on_param_list,
@@ -184,13 +187,23 @@ class Gcs:
         i = self.params.index(name)
         if i is None:
             self.stats["param_unknown"] += 1
+            self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"unknown param {name[:16]!r}")
             return
         self.stats["param_sets"] += 1
-        try:
-            self.params.set(name, msg.param_value)
-        except ParamError as exc:
+        if msg.param_type != MAV_PARAM_TYPE_REAL32:
+            # every parameter here is REAL32: a value typed otherwise is a station's mistake (PX4 refuses it too)
             self.stats["param_sets_rejected"] += 1
-            self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"param rejected: {exc}")
+            self.stats["param_type_mismatch"] += 1
+            self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"{name} type {msg.param_type} not REAL32")
+        else:
+            try:
+                self.params.set(name, msg.param_value)
+            except ParamError:
+                # short enough for STATUSTEXT's 50 characters with any name: "<NAME> <v> out of range [a,b]"
+                self.stats["param_sets_rejected"] += 1
+                spec = self.params.specs[i]
+                self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING,
+                                f"{name} {f32(msg.param_value):.4g} out of range [{spec.min:g},{spec.max:g}]")
         self._send_param(t_us, i)
 
     def _ack(self, t_us: int, msg, command: int, result: int) -> None:
