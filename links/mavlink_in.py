@@ -5,7 +5,8 @@ What it does
     station answers to) with a bound on the work per call, cuts each datagram into MAVLink frames by
     their headers (a UDP datagram normally holds whole frames; a partial frame is dropped, never carried
     over into the next datagram), and decodes each frame with pymavlink's ``MAVLink.decode``, which checks
-    the CRC (with the message's CRC extra) and, when signing is on, the signature. The decoder's
+    the CRC (with the message's CRC extra) and, when signing is on, the signature (checked before the
+    stream's timestamp is recorded, unlike pymavlink's own check: see ``_SigningDecoder``). The decoder's
     ``signing`` state is the encoder's own object, so the link's signing timestamp moves forward with the
     newest valid timestamp received, as the MAVLink 2 signing spec asks.
 
@@ -35,6 +36,8 @@ Imports: the standard library and pymavlink only (``links`` layer contract).
 
 from __future__ import annotations
 
+import hashlib
+
 from pymavlink.dialects.v20 import common as mavlink2
 
 from .mavlink_frame import frame_error
@@ -50,6 +53,7 @@ _V1 = 0xFE
 _V2 = 0xFD
 _IFLAG_SIGNED = 0x01
 _SIG_LEN = 13
+_NEW_STREAM_WINDOW = 6_000_000          # one minute in signing units (10 µs)
 
 
 def split_frames(data: bytes) -> tuple[list[bytes], int]:
@@ -87,6 +91,34 @@ def split_frames(data: bytes) -> tuple[list[bytes], int]:
     return frames, junk
 
 
+class _SigningDecoder(mavlink2.MAVLink):
+    """pymavlink's decoder with the signature checked **before** the stream's timestamp is recorded.
+
+    pymavlink 2.4's ``check_signature`` stores the frame's timestamp as the stream's newest *before* it
+    compares the signature, so one forged frame (any key, or none) carrying a high timestamp for a
+    ground station's (link id, system, component) makes every genuine frame of that station "old" and
+    rejected from then on, and forged frames add streams without bound: a lock-out and a memory leak by
+    unauthenticated input (found by tests/test_fuzz_decoders.py). Here a frame must be signed with the key
+    first; only then is its timestamp judged (newer than the stream's last, or, for a new stream, at most
+    one minute behind our own signing time: the MAVLink 2 signing rules) and recorded."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        sig = self.signing
+        if hashlib.sha256(sig.secret_key + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        timestamp = int.from_bytes(msgbuf[-12:-6], "little")
+        stream = (msgbuf[-13], srcSystem, srcComponent)
+        last = sig.stream_timestamps.get(stream)
+        if last is not None:
+            if timestamp <= last:
+                return False                     # replayed or reordered
+        elif timestamp + _NEW_STREAM_WINDOW < sig.timestamp:
+            return False                         # a new stream from more than a minute ago
+        sig.stream_timestamps[stream] = timestamp
+        sig.timestamp = max(sig.timestamp, timestamp)
+        return True
+
+
 class MavlinkIn:
     """Inbound side of one MAVLink link; see the module docstring for the counters."""
 
@@ -97,7 +129,7 @@ class MavlinkIn:
         self.max_frames = int(max_frames_per_poll)
         self.signing = bool(getattr(out, "signing", False))
         # its own decoder (no partial-frame state shared with anyone), sharing the encoder's signing state
-        self._dec = mavlink2.MAVLink(None, srcSystem=out.system_id, srcComponent=out.component_id)
+        self._dec = _SigningDecoder(None, srcSystem=out.system_id, srcComponent=out.component_id)
         self._dec.signing = out.mav.signing
         self.stats: dict[str, int] = {
             "frames": 0, "accepted": 0, "bad_crc": 0, "malformed": 0, "unknown": 0, "bad_length": 0,

@@ -471,3 +471,102 @@ def _print_report():
     yield
     if os.environ.get("KFSITL_FUZZ_REPORT") is None and REPORT:
         print(json.dumps(REPORT, indent=1, sort_keys=True))
+
+
+# ------------------------------------------------------------------------ MAVLink 2 signing on the GCS link
+
+SIGN_KEY = bytes(range(32))
+N_SIGNED = max(N_BULK // 5, 1000)
+
+
+def test_signed_link_accepts_only_fresh_frames_signed_with_the_key():
+    """Signing on: 2x10^4 frames, each one of: a fresh frame signed with the key (accepted once), then the
+    same bytes again (replay: same link id and timestamp), the frame with one byte changed anywhere
+    (header, payload, CRC, link id, timestamp, signature), signed with another key, unsigned, MAVLink 1,
+    an older timestamp on the same stream, or another link id reusing an old timestamp beyond the
+    one-minute window. Only the fresh frames get through; every other one is counted as a rejection."""
+    rng = random.Random(77)
+    out = MavlinkOut(None, signing_key=SIGN_KEY)
+    inp = MavlinkIn(out)
+    now = out.mav.signing.timestamp
+    enc = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    enc.signing.secret_key, enc.signing.sign_outgoing, enc.signing.timestamp = SIGN_KEY, True, now + 1
+    other = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    other.signing.secret_key, other.signing.sign_outgoing, other.signing.timestamp = bytes(32), True, now + 1
+    plain = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+    msgs = [mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3), mavlink2.MAVLink_timesync_message(0, 5),
+            mavlink2.MAVLink_param_set_message(1, 1, b"EKF_GPS_P_GATE", 7.0, 9)]
+    kinds: dict[str, int] = {}
+    fresh = 0
+    old_frames: list[bytes] = []
+    t0 = time.process_time()
+    for _ in range(N_SIGNED):
+        m = rng.choice(msgs)
+        kind = rng.choice(("fresh", "replay", "byte", "wrong_key", "unsigned", "v1", "old_ts", "link_id"))
+        kinds[kind] = kinds.get(kind, 0) + 1
+        if kind in ("fresh", "replay", "byte", "link_id"):
+            frame = bytes(m.pack(enc))
+            if kind == "fresh" or kind == "replay":
+                got = inp.decode_datagram(frame)
+                assert [bytes(x.get_msgbuf()) for x in got] == [frame]
+                fresh += 1
+                old_frames.append(frame)
+                if kind == "fresh":
+                    continue
+                data = frame                                           # the same frame again
+            elif kind == "byte":
+                b = bytearray(frame)
+                i = rng.randrange(1, len(b))
+                b[i] ^= rng.randrange(1, 256)
+                data = bytes(b)
+            else:                                                      # link id changed, signature kept
+                b = bytearray(frame)
+                b[-13] ^= rng.randrange(1, 256)
+                data = bytes(b)
+        elif kind == "wrong_key":
+            data = bytes(m.pack(other))
+        elif kind == "unsigned":
+            data = bytes(m.pack(plain))
+        elif kind == "v1":
+            data = bytes(m.pack(plain, force_mavlink1=True))
+        else:                                                          # an earlier frame of this stream
+            data = rng.choice(old_frames) if old_frames else bytes(m.pack(plain))
+        before = _rejects(inp.stats)
+        assert inp.decode_datagram(data) == [], (kind, data.hex())
+        assert _rejects(inp.stats) >= before + 1, kind           # counted (a cut frame may count twice)
+    cpu = time.process_time() - t0
+    s = inp.stats
+    assert s["accepted"] == s["signed_accepted"] == fresh
+    assert s["rejected_unsigned"] >= kinds["unsigned"] + kinds["v1"] and s["rejected_bad_signature"] > 0
+    _record("mavlink_signed_gcs", frames=N_SIGNED, delivered=fresh, rejected=N_SIGNED - fresh, kinds=kinds,
+            counters=dict(s), cpu_s=round(cpu, 2))
+    out.close()
+
+
+def test_a_forged_frame_cannot_lock_a_signed_ground_station_out():
+    """One frame signed with another key (or with its timestamp bytes raised after signing) carrying a
+    timestamp far ahead for the station's stream (link 0, system 255, component 190) must change nothing:
+    the station's next genuine frame is accepted, and forged frames add no stream."""
+    out = MavlinkOut(None, signing_key=SIGN_KEY)
+    inp = MavlinkIn(out)
+    now = out.mav.signing.timestamp
+    hb = mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+
+    def signed(key, ts):
+        enc = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+        enc.signing.secret_key, enc.signing.sign_outgoing, enc.signing.timestamp = key, True, ts
+        return bytes(hb.pack(enc))
+
+    assert len(inp.decode_datagram(signed(SIGN_KEY, now + 10))) == 1
+    assert inp.decode_datagram(signed(bytes(32), now + 10**9)) == []               # another key, far ahead
+    raised = bytearray(signed(SIGN_KEY, now + 20))
+    raised[-12:-6] = (now + 10**9).to_bytes(6, "little")                           # timestamp raised after signing
+    assert inp.decode_datagram(bytes(raised)) == []
+    for k in range(1000):                                                          # forged frames, many streams
+        enc = mavlink2.MAVLink(None, srcSystem=k % 250 + 1, srcComponent=k // 250 + 1)
+        enc.signing.secret_key, enc.signing.sign_outgoing, enc.signing.timestamp = bytes(32), True, now + k
+        assert inp.decode_datagram(bytes(hb.pack(enc))) == []
+    assert len(inp.decode_datagram(signed(SIGN_KEY, now + 30))) == 1                # the station still gets in
+    assert len(out.mav.signing.stream_timestamps) == 1
+    assert inp.stats["rejected_bad_signature"] == 1002 and inp.stats["signed_accepted"] == 2
+    out.close()
