@@ -326,7 +326,8 @@ def test_gcs_answers_commands_timesync_mission_and_param_protocol(tmp_path, isol
     pv = [(m.param_id, m.param_value) for m in got if m.get_type() == "PARAM_VALUE"]
     assert pv == [("EKF_GPS_P_GATE", 12.5)] * 4                  # set, two rejected (old value), read
     texts = [m.text for m in got if m.get_type() == "STATUSTEXT"]
-    assert len(texts) == 2 and all("EKF_GPS_P_GATE" in t for t in texts)
+    assert len(texts) == 3 and all("EKF_GPS_P_GATE" in t and "out of range" in t for t in texts[:2])
+    assert "NO_SUCH_PARAM" in texts[2] and "unknown" in texts[2]     # an unknown name: STATUSTEXT, no PARAM_VALUE
     assert w.gcs.stats["not_for_us"] == 1 and w.gcs.stats["param_unknown"] == 2
     assert w.gcs.stats["handler_errors"] == 0
 
