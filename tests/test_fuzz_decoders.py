@@ -87,10 +87,21 @@ def _gcs_corpus(rng: random.Random) -> list[bytes]:
     return [bytes(x) for x in out]
 
 
+_EST = None
+
+
 def _gcs(tmp_path=None) -> Gcs:
+    """The real handler with a real stream table (commands reach TelemetryTask), no socket."""
+    global _EST
+    from estimator.eskf.filter import EskfConfig
+    from firmware_sim.estimator_task import EstimatorTask
+    from firmware_sim.telemetry import TelemetryTask
+
+    if _EST is None:
+        _EST = EstimatorTask("eskf", np.float64, EskfConfig())     # real, not aligned (shared: read only here)
     out = MavlinkOut(None)
     prm = new_params(np.float64)
-    return Gcs(out, MavlinkIn(out), None, ParamTable(prm, SPECS))
+    return Gcs(out, MavlinkIn(out), TelemetryTask(_EST, out), ParamTable(prm, SPECS))
 
 
 def _rejects(s: dict) -> int:
