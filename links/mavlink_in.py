@@ -44,9 +44,10 @@ from .mavlink_frame import frame_error
 
 __all__ = ["MAX_DATAGRAMS_PER_POLL", "MAX_FRAMES_PER_POLL", "MavlinkIn", "split_frames"]
 
-# Work per poll (the GCS task runs at 50 Hz inside the 1 kHz frame): decoding and answering one message
-# costs ~30-100 us on a busy host, so 8 frames per poll (400 messages/s, far above what a ground station
-# sends) keep a flood's cost per poll under a millisecond frame; the rest waits or is dropped, counted.
+# Work per poll (the GCS inbound task runs at 50 Hz inside the 1 kHz frame): decoding and answering one
+# message costs ~30-100 µs of CPU on a busy host, so 4 frames per poll (200 messages/s, far above what a
+# ground station sends) keep a 10^4 messages/s flood at ~0.3 ms per poll (p99 0.6 ms; RELIABILITY.md);
+# the rest waits in the socket buffer or is dropped, counted.
 MAX_DATAGRAMS_PER_POLL = 8
 MAX_FRAMES_PER_POLL = 4
 _V1 = 0xFE
