@@ -130,6 +130,9 @@ class MavlinkKeyError(ValueError):
     """A bad ``--mavlink-key`` file; ``str(exc)`` is one human-readable line."""
 
 
+KEY_FILE_MAX_BYTES = 4096
+
+
 def load_signing_key(path: str | Path) -> bytes:
     """Read a MAVLink 2 signing key file and return the 32-byte secret key.
 
@@ -139,7 +142,12 @@ def load_signing_key(path: str | Path) -> bytes:
     """
     shown = repr(str(path))
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        with open(path, "rb") as fh:                 # bounded: /dev/zero or a huge file is not a key file
+            raw = fh.read(KEY_FILE_MAX_BYTES + 1)
+        if len(raw) > KEY_FILE_MAX_BYTES:
+            raise MavlinkKeyError(f"bad --mavlink-key {shown}: larger than {KEY_FILE_MAX_BYTES} bytes, "
+                                  "not a key file (expected 64 hex digits or a passphrase)")
+        text = raw.decode("utf-8")
     except UnicodeDecodeError:
         raise MavlinkKeyError(f"bad --mavlink-key {shown}: not a UTF-8 text file") from None
     except OSError as exc:

@@ -581,3 +581,30 @@ def test_a_forged_frame_cannot_lock_a_signed_ground_station_out():
     assert len(out.mav.signing.stream_timestamps) == 1
     assert inp.stats["rejected_bad_signature"] == 1002 and inp.stats["signed_accepted"] == 2
     out.close()
+
+
+# ------------------------------------------------------------------------ key files (user input)
+
+@settings(max_examples=200, derandomize=True, deadline=None, database=None,
+          suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.binary(max_size=5000))
+def test_any_key_file_gives_a_key_or_one_line_error(tmp_path, data):
+    from links.mavlink_out import MavlinkKeyError, load_signing_key
+
+    path = tmp_path / "k"
+    path.write_bytes(data)
+    try:
+        key = load_signing_key(path)
+    except MavlinkKeyError as exc:
+        assert "\n" not in str(exc) and "--mavlink-key" in str(exc)
+    else:
+        assert isinstance(key, bytes) and len(key) == 32
+
+
+def test_endless_or_huge_key_file_is_refused_not_read(tmp_path):
+    from links.mavlink_out import MavlinkKeyError, load_signing_key
+
+    (tmp_path / "big").write_bytes(b"a" * 100_000)
+    for p in ("/dev/zero", tmp_path / "big"):
+        with pytest.raises(MavlinkKeyError, match="not a key file"):
+            load_signing_key(p)
