@@ -16,6 +16,7 @@ a flight controller's drivers do:
 from __future__ import annotations
 
 import dataclasses
+import math
 import operator
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,7 +33,10 @@ EXP_INV = 0.19026323   # R·L/g0 for dry air (ISO 2533)
 
 
 def altitude_from_pressure(p_pa: float) -> float:
-    """ISA troposphere: h = T0/L · (1 − (p/p0)^(R L / g0))."""
+    """ISA troposphere: h = T0/L · (1 − (p/p0)^(R L / g0)); NaN for a pressure that is not > 0 (a negative
+    one would make a complex number, which no sensor check expects: found by tests/test_hostile_sim.py)."""
+    if not p_pa > 0.0:
+        return math.nan
     return T0_K / LAPSE_KPM * (1.0 - (p_pa / P0_PA) ** EXP_INV)
 
 

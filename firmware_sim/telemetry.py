@@ -198,6 +198,12 @@ def _cm_u16(x_m: float) -> int:
     return int(min(_U16 - 1, round(x_m * 100.0))) if math.isfinite(x_m) and x_m >= 0 else _U16
 
 
+def _mm_u32(x: float) -> int:
+    """A length (or speed) in mm for a uint32 accuracy field; UINT32_MAX when unknown (NaN: a receiver that
+    reports no accuracy, e.g. HIL_GPS eph = 65535) or not a length (negative, ±inf)."""
+    return int(min(2**32 - 1, round(x * 1000.0))) if math.isfinite(x) and x >= 0 else 2**32 - 1
+
+
 def _cdeg(yaw_rad: float) -> int:
     """Heading in centidegrees 0..35999 (UINT16_MAX when unknown)."""
     if not math.isfinite(yaw_rad):
@@ -465,10 +471,9 @@ class TelemetryTask:
         msg = mavlink2.MAVLink_gps_raw_int_message(
             int(fix.t_us), int(fix.fix_type), _i32(fix.lat_deg * 1e7), _i32(fix.lon_deg * 1e7),
             _i32(fix.alt_m * 1000.0), _cm_u16(fix.h_acc_m), _cm_u16(fix.v_acc_m),
-            min(_U16 - 1, int(round(speed * 100.0))), cog,
+            _cm_u16(speed), cog,
             min(254, int(fix.num_sats)), _i32(fix.alt_m * 1000.0),
-            int(min(2**32 - 1, round(fix.h_acc_m * 1000.0))), int(min(2**32 - 1, round(fix.v_acc_m * 1000.0))),
-            int(min(2**32 - 1, round(fix.s_acc_mps * 1000.0))), 0, 0)
+            _mm_u32(fix.h_acc_m), _mm_u32(fix.v_acc_m), _mm_u32(fix.s_acc_mps), 0, 0)
         self.mav.send(t_us, msg)
         return True
 

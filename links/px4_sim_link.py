@@ -139,7 +139,8 @@ class Px4SimLink(SharedLink):
     def summary(self) -> dict:
         c = self.client
         return {"stats": dict(self.stats), "samples": {k: dict(v) for k, v in c.hil.samples.items()},
-                "messages_in": dict(c.hil.stats), "client": dict(c.stats), "ignored": self.ignored,
+                "messages_in": dict(c.hil.stats), "refused": dict(c.hil.refused), "client": dict(c.stats),
+                "ignored": self.ignored,
                 "stalled": self.stalled, "closed_by_simulator": self.closed_by_simulator,
                 "time_offset_us": self._offset or 0, "truth_received": self.truth_received,
                 "wait_host_s": round(self.wait_host_s, 6),
