@@ -43,7 +43,8 @@ def test_hostile_simulator_cannot_crash_the_run(monkeypatch):
             sim.communicate(timeout=10)
     peer = json.loads(out.strip().splitlines()[-1])
     link = res.links["px4_sim_link"]
-    print(json.dumps({"peer": peer, "px4_sim": res.links["px4_sim"], "link": {k: link[k] for k in ("refused", "messages_in")}}))
+    print(json.dumps({"peer": peer, "px4_sim": res.links["px4_sim"],
+                      "link": {k: link[k] for k in ("refused", "messages_in")}}))
     assert peer["hostile_frames"] > 1000 and peer["steps"] >= 5999
     assert res.links["px4_sim"]["rejected"] > 0 and link["refused"]["bad_time"] > 0
     assert res.t_us[-1] >= int(dur * 1e6) - 20_000
