@@ -32,7 +32,13 @@ Members
     ``covariance_nav() -> ndarray``
                                 the horizon covariance in ESKF coordinates (body δθ, δv, δp, biases ...; the
                                 InEKF maps its invariant P); ``covariance`` is the native one (read-only)
-    ``counters() -> dict``      the filter's integer counters (``n_*``)
+    ``counters() -> dict``      the filter's integer counters (``n_*``; ``n_attempt_overflow`` and
+                                ``n_attempt_unlogged``: attempts the attempt ring lost, 0 in a healthy run)
+    ``drain_attempts(out) -> int``
+                                move every fusion attempt (fused or rejected) recorded since the last call
+                                into ``out`` (``core.status.attempt_dtype`` of the filter's dtype, oldest
+                                first, as many as fit) and return how many (``core.attempts``: the ring the
+                                compiled fusion path appends to; the innovation log drains it)
     ``initialised``             the filter runs (nothing un-initialises it)
     ``estimates_position``      it estimates velocity and position (else: attitude only; v, p published NaN,
                                 alignment without a GNSS fix, baro and GNSS position not used)
@@ -77,6 +83,8 @@ class NavFilter(Protocol):
     def covariance_nav(self) -> np.ndarray: ...
 
     def counters(self) -> dict[str, int]: ...
+
+    def drain_attempts(self, out: np.ndarray) -> int: ...
 
     @property
     def initialised(self) -> bool: ...

@@ -9,6 +9,12 @@ set at alignment so the baro agrees with the GNSS height (PX4 does the same). Ev
 GNSS sample first passes its ``data_validator.DataValidator``: a bit-identical repeat (a stuck
 sensor) is not fused, and a sensor stuck for 0.5 s is flagged stale in ``health``.
 
+Every fusion attempt the filter makes (fused or rejected) lands in its attempt ring
+(estimator/core/attempts.py); the task drains the ring into the innovation log
+(firmware_sim/innovation_log.py) in batches: before the attempts since the last drain can reach half
+the ring (counted from an upper bound, the fusions ``imu`` reports plus one per queued measurement),
+and at the end (``drain_attempts``). No row is lost at any sensor rate the ring can be drained at.
+
 The task talks to its filter only through ``estimator.api.NavFilter``: it hands every filter the same
 navigation measurements, and a filter that is not a navigation filter says so there. The
 attitude-only MEKF (``estimates_position`` False) sits behind its adapter ``estimator.mekf.nav.MekfNav``,
@@ -24,6 +30,7 @@ import dataclasses
 import numpy as np
 
 from estimator.api import NavFilter
+from estimator.core.attempts import ATTEMPT_RING_LEN
 from estimator.core.snapshot import empty_snapshot
 from estimator.eskf.filter import Eskf, EskfConfig
 from estimator.inekf.filter import Inekf
@@ -31,6 +38,7 @@ from estimator.mekf.nav import MekfNav
 from estimator.ukfm.filter import UkfmFilter
 
 from .data_validator import sensor_validators
+from .innovation_log import InnovationLog
 
 FILTERS = {
     "eskf": "22-state ESKF: core 15 + magnetometer hard iron + baro bias + GNSS Gauss-Markov bias",
@@ -61,7 +69,7 @@ class EstimatorTask:
     """Alignment, the filter's inputs and the published state, over any ``estimator.api.NavFilter``."""
 
     def __init__(self, filter_name: str, dtype, cfg: EskfConfig, gnss_gm_fraction: float = 0.8,
-                 align_samples: int = 50, no_gnss_aid=None, static_gyro_bias=None):
+                 align_samples: int = 50, no_gnss_aid=None, static_gyro_bias=None, innovation_log: bool = True):
         self.filter = f = make_filter(filter_name, dtype, cfg)
         # without GNSS (firmware_sim/no_gnss_aid.py): accel + mag alignment and a constant-position aid
         self.no_gnss_aid = no_gnss_aid
@@ -82,6 +90,11 @@ class EstimatorTask:
         self._gyro_last = np.zeros(3)
         self.n_imu_rejected = 0
         self.fusions = 0                      # running count of fusions attempted (any kind)
+        # the innovation log (None: off, the ring is not drained and counts its lost rows); drained
+        # when the attempts since the last drain may reach half the ring (module docstring)
+        self.innovations = InnovationLog(f.x.dtype, ATTEMPT_RING_LEN) if innovation_log else None
+        self._drain_every = ATTEMPT_RING_LEN // 2
+        self._drain_at = self._drain_every if innovation_log else float("inf")
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
         self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
         self.numeric = {"checks": 0, "nonfinite_checks": 0, "min_eig_P": float("inf"), "max_q_norm_err": 0.0}
@@ -122,6 +135,8 @@ class EstimatorTask:
             self.n_imu_rejected += 1          # non-finite, out of range or out of order
             return
         self.fusions += r                     # fusions this sample caused (for latency probes)
+        if self.fusions >= self._drain_at:
+            self.drain_attempts()
         if self.input_log is not None:         # before alignment too: the horizon starts in the past
             self.input_log.on_imu(s.t_us, s.gyro_b_rps, s.accel_b_mps2)
         self.t_imu_us = s.t_us
@@ -186,6 +201,7 @@ class EstimatorTask:
 
     def _push(self, kind: str, t_us: int, z, var) -> None:
         self.filter.push(kind, t_us, z, var)
+        self._drain_at -= 1                   # a push may fuse at once (the MEKF's velocity fix): one attempt
         if self.input_log is not None:
             self.input_log.on_meas(kind, t_us, z, var)
 
@@ -209,6 +225,19 @@ class EstimatorTask:
         self.baro_offset_m = self._baro_last_m + float(g.p_ned_m[2])
         if self.input_log is not None and f.initialised:
             self.input_log.on_start(f.t_horizon_us, f.x, f.covariance)
+
+    def drain_attempts(self) -> int:
+        """Move the filter's recorded fusion attempts into the innovation log (also at the end of a
+        run); returns how many. Nothing when the log is off."""
+        log = self.innovations
+        if log is None:
+            return 0
+        total = 0
+        while (n := self.filter.drain_attempts(log.buffer)) > 0:
+            log.take(n)
+            total += n
+        self._drain_at = self.fusions + self._drain_every
+        return total
 
     # ---------------------------------------------------------------- numeric health (1 Hz)
     def housekeeping(self, t_us: int) -> None:

@@ -21,7 +21,8 @@ Scheduler task table (fixed order; every task runs at the tick it is due, see fi
 The harness drives it: ``start(t0_us)``, then ``tick(t_us)`` (the scheduler's own bound method, no extra
 call per tick) at every 1 ms; ``pace(t_us)`` in real time. It reads the published state by ``snapshot()``
 (a list laid out by ``SNAP``, re-exported here) when ``initialised``; after the loop ``close()`` and
-``report()`` (the fusion / counters / telemetry / health / latency / numeric / timing sections).
+``report()`` (the fusion / counters / telemetry / health / latency / numeric / timing sections), and
+``write_innovations(path)``: every fusion attempt (firmware_sim/innovation_log.py).
 
 The 1 kHz path is kept lean: task bodies are methods, but what they call per tick is bound once here.
 """
@@ -97,6 +98,7 @@ class FirmwareConfig:
     mav_type: int = MAV_TYPE_FIXED_WING     # the airframe's MAV_TYPE (HEARTBEAT, land-detector preset)
     no_gnss_aid: bool = False               # no GNSS: align from accel + mag, constant-position aid (no_gnss_aid.py)
     static_gyro_bias: bool = False          # a stationary start's mean gyro as the gyro-bias prior (static_align.py)
+    innovation_log: bool = True             # keep every fusion attempt (innovation_log.py); False: measure its cost
 
     def tuning(self) -> Tuning:
         """The parameters in effect at start, with their origins (before ``params``)."""
@@ -117,7 +119,8 @@ class Firmware:
         self.est = est = EstimatorTask(cfg.filter, np.dtype(cfg.dtype), cfg.estimator_config(tuning),
                                        gnss_gm_fraction=tuning.values["gnss_gm_fraction"],
                                        no_gnss_aid=ConstantPositionAid() if cfg.no_gnss_aid else None,
-                                       static_gyro_bias=StaticGyroBias() if cfg.static_gyro_bias else None)
+                                       static_gyro_bias=StaticGyroBias() if cfg.static_gyro_bias else None,
+                                       innovation_log=cfg.innovation_log)
         self._gnss_delay_ms = tuning.values["gnss_delay_ms"]
         self._fix_offset_us = tuning.fix_offset_us()     # 0 unless the GNSS delay is mistuned
         est.warmup()
@@ -289,10 +292,17 @@ class Firmware:
         write_param_file(path, self.params.values())
 
     def close(self) -> None:
-        """Close the telemetry socket, the tlog and the zenoh session (call once, after the loop)."""
+        """Close the telemetry socket, the tlog and the zenoh session (call once, after the loop); the
+        innovation log takes the last fusion attempts."""
+        self.est.drain_attempts()
         self.mav.close()
         if self.state_out is not None:
             self.state_out.close()
+
+    def write_innovations(self, path: Path) -> int | None:
+        """innovations.csv: every fusion attempt of the run (after ``close()``); None when the log is off."""
+        log = self.est.innovations
+        return None if log is None else log.write_csv(path)
 
     def fusion_report(self) -> dict:
         fusion = {}

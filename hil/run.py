@@ -30,6 +30,7 @@ import numpy as np
 from pygeomag import GeoMag
 
 from firmware_sim.firmware import Firmware, FirmwareConfig
+from firmware_sim.innovation_log import INNOVATIONS_FILE
 from firmware_sim.tuning import TuningError, check_table
 from links.hil_mapping import MAPPINGS, build_links, channel_from_table
 from links.mavlink_out import MAV_TYPE_FIXED_WING, MAV_TYPE_QUADROTOR
@@ -81,6 +82,7 @@ class RunConfig:
     record_sensors: Path | None = None     # write what reached the firmware's ports here (hil/sensor_stream.py)
     sensors: object = None                 # hil.sensor_stream.SensorStream: replay it instead of plant + links
     firmware_overrides: dict | None = None  # extra [firmware] keys on top of the scenario's (origin "override")
+    innovation_log: bool = True            # keep every fusion attempt (innovations.csv); False: for its cost bench
 
 
 @dataclass
@@ -210,7 +212,7 @@ def _firmware(cfg: RunConfig, inputs: dict, imu_rx, sensor_rx) -> Firmware:
         zenoh_connect=cfg.zenoh_connect, zenoh_vehicle=cfg.zenoh_vehicle, zenoh_fallback=cfg.zenoh_fallback,
         realtime=cfg.realtime, target_scale=cfg.target_scale, budgets=cfg.budgets,
         gnss_fuse_at_arrival=cfg.gnss_fuse_at_arrival, sensor_nominal_latency_us=inputs["sensor_nominal_latency_us"],
-        mav_type=inputs["mav_type"]),
+        mav_type=inputs["mav_type"], innovation_log=cfg.innovation_log),
         imu_rx, sensor_rx)
 
 
@@ -362,6 +364,7 @@ def _result(cfg: RunConfig, rig: _Rig, rec: Recorder, loop: dict, duration_s: fl
     fw.close()
     if cfg.out_dir:
         fw.write_params(Path(cfg.out_dir) / "params.txt")
+        fw.write_innovations(Path(cfg.out_dir) / INNOVATIONS_FILE)
     # where the loop's host time went: the firmware's tasks from the scheduler's own timing (the
     # receive side of the links runs inside the drivers/estimator tasks), the rest is the logging
     # and loop overhead

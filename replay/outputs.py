@@ -20,7 +20,8 @@ from .compare import quat_to_euler_deg
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
               "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps"]
 EST_COLS = TRUTH_COLS + ["sigma_roll_deg", "sigma_pitch_deg", "sigma_yaw_deg", "sigma_pn_m", "sigma_pe_m", "sigma_pd_m"]
-REPLAY_FILES = ("compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog", "params.txt")
+REPLAY_FILES = ("compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog", "params.txt",
+                "innovations.csv")
 TABLE_FILE = "compare.md"
 
 
@@ -64,6 +65,8 @@ def write_replay(res, out_dir: Path, plot: bool = True) -> None:
     write_csv(out_dir / "reference.csv", TRUTH_COLS, res.t_us, ref_rows)
     (out_dir / "compare.json").write_text(json.dumps(clean(res.compare), indent=1, allow_nan=False) + "\n")
     write_param_file(out_dir / "params.txt", res.fw_report["telemetry"]["params"])
+    if res.innovations is not None:
+        res.innovations.write_csv(out_dir / "innovations.csv")
     if plot:
         write_overlay(res, out_dir / "attitude.png")
 

@@ -64,6 +64,7 @@ class ReplayResult:
     fw_report: dict
     cpu_s: float
     log_s: float
+    innovations: object = None       # firmware_sim.innovation_log.InnovationLog: every fusion attempt
 
 
 def declination_deg(params: dict) -> tuple[float, str]:
@@ -115,36 +116,23 @@ def home_of(log: LogData) -> tuple[float, float, float]:
 
 
 def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool):
-    """Tick every 1 ms; a 10 ms row of the snapshot; each fused measurement's innovation and NIS."""
+    """Tick every 1 ms; a 10 ms row of the snapshot (the fusions are in the firmware's innovation log)."""
     n_rows = (t_last - t_first) // ROW_US + 2
     t_rows = np.zeros(n_rows, np.int64)
     rows = np.full((n_rows, len(fw.snapshot())), np.nan)
-    est, flt = fw.est, fw.filter
-    kinds = [(i, k) for i, k in enumerate(("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity"))]
-    seen = [0] * len(kinds)
-    innov = {k: [] for _, k in kinds}
     tick, snapshot = fw.tick, fw.snapshot
-    n_fus, i = est.fusions, 0
+    i = 0
     fw.start(t_first)
     for t in range(t_first, t_last + 1, TICK_US):
         tick(t)
         if pace:
             fw.pace(t)
-        if est.fusions != n_fus:
-            n_fus = est.fusions
-            status = flt.status           # read here: a filter may replace its status array (UKF-M)
-            for j, kind in kinds:
-                rec = status[j]
-                n = int(rec["n_fused"])
-                if n != seen[j]:
-                    seen[j] = n
-                    innov[kind].append((np.array(rec["innov"][:int(rec["dim"])], float), float(rec["nis"])))
         if t % ROW_US == 0:
             t_rows[i] = t
             if fw.initialised:
                 rows[i] = snapshot()
             i += 1
-    return t_rows[:i], rows[:i], innov
+    return t_rows[:i], rows[:i]
 
 
 def _ned_about(home, ref_geo: np.ndarray, p_ned: np.ndarray, undulation_m: float) -> np.ndarray:
@@ -210,9 +198,10 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     fw = Firmware(firmware_config(log, mapped, opts, home, m_ned), imu_rx, sensor_rx)
     t_first = (t_from // TICK_US + 1) * TICK_US
     c0 = time.process_time()
-    t_rows, rows, innov = _loop(fw, t_first, t_to + TICK_US, opts.realtime)
+    t_rows, rows = _loop(fw, t_first, t_to + TICK_US, opts.realtime)
     cpu_s = time.process_time() - c0
     fw.close()
+    innov = fw.est.innovations.fused_by_kind()
     fw_rep = fw.report()
     est = {"q": rows[:, SNAP["q"]], "v": rows[:, SNAP["v"]], "p": rows[:, SNAP["p"]],
            "sig_e": rows[:, SNAP["sig_e"]], "sig_p": rows[:, SNAP["sig_p"]]}
@@ -246,4 +235,4 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
                      "params": mapped.origin, "unmapped_params": mapped.unmapped}
     log_s = (t_rows[-1] - t_rows[0]) * 1e-6 if len(t_rows) > 1 else 0.0
     cmp["speed"] = {"cpu_s": cpu_s, "log_s": log_s, "x_log_time": log_s / cpu_s if cpu_s > 0 else None}
-    return ReplayResult(t_rows, est, ref, ekf2, cmp, fw_rep, cpu_s, log_s)
+    return ReplayResult(t_rows, est, ref, ekf2, cmp, fw_rep, cpu_s, log_s, fw.est.innovations)

@@ -60,6 +60,11 @@ BENCH_TARGETS = {
              "Run the default scenario as `kfsitl run` does, with the CLI's defaults (default link mapping, and "
              "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
              "loop's host time (60 s runs; 10 s with --quick)."),
+    "innovations": ("what the innovation log (innovations.csv) costs the real-time factor, log on vs off",
+                    "Run the cruise scenario with the ESKF, alternating the innovation log on and off in one "
+                    "process (30 s runs, 5 pairs; 10 s x 3 with --quick), and print the median ratio of the "
+                    "real-time factors on CPU time, RTF(on) / RTF(off) (bound: >= 0.95), and the kernels' "
+                    "per-attempt ring copy in ns (tools/bench_innovations.py)."),
     "campaign": ("campaign cost: five filters on a shared plant vs one ESKF run, 1 vs 2 workers",
                  "CPU seconds of five filters (eskf, eskf15, iekf, inekf, mekf) on one (scenario, seed) with the "
                  "plant run once, against one ESKF run and five full runs; wall time of a campaign on 1 and 2 "
@@ -218,6 +223,10 @@ def _dispatch(args) -> int:
         from tools.bench_campaign import run_bench_campaign
 
         return run_bench_campaign(args.json, quick=args.quick)
+    if args.cmd == "bench" and args.what == "innovations":
+        from tools.bench_innovations import run_bench_innovations
+
+        return run_bench_innovations(args.json, quick=args.quick)
     if args.cmd == "bench" and args.what == "links":
         from tools.bench_links import run_bench_links
 

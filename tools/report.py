@@ -17,10 +17,11 @@ from tools.verdict import run_warnings
 
 TRUTH_COLS = ["t_us", "roll_deg", "pitch_deg", "yaw_deg", "qw", "qx", "qy", "qz",
               "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps"]
-# every file a run writes into its out dir (this module, hil/run.py: telemetry.tlog and params.txt);
+# every file a run writes into its out dir (this module, hil/run.py: telemetry.tlog, params.txt and
+# innovations.csv);
 # a run removes these from the folder before it starts, so a reused folder never mixes two runs
 RUN_FILES = ("report.json", "estimate.csv", "truth.csv", "smoothed.csv", "telemetry.tlog", "params.txt",
-             "sensors.npz")
+             "sensors.npz", "innovations.csv")
 EST_COLS = TRUTH_COLS + ["sigma_roll_deg", "sigma_pitch_deg", "sigma_yaw_deg", "sigma_pn_m", "sigma_pe_m", "sigma_pd_m"]
 
 

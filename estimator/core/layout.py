@@ -182,19 +182,19 @@ class PackPlan:
 # The ESKF's packed arrays (eskf/kernels.py carves them; eskf.py owns them).
 ESKF_PACK = PackPlan(
     ("x", "xo", "prm", "acc", "var_min", "var_max", "P", "Pw", "imu_d", "mq_z", "mq_r", "wk"),
-    ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols", "status", "imu_f"),
+    ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols", "status", "imu_f", "attempts", "attempt_head"),
 )
 
 # The InEKF's packed arrays (inekf/kernels.py carves them; inekf/filter.py owns them). xc, xoc: the
 # Kahan compensation of v and p for x and xo; acc holds the covariance accumulators and the origin.
 INEKF_PACK = PackPlan(
     ("x", "xo", "xc", "xoc", "acc", "prm", "var_min", "var_max", "P", "wk", "imu_d", "mq_z", "mq_r"),
-    ("lay", "iv", "imu_t", "imu_f", "mq_t", "mq_k", "hcols"),
+    ("lay", "iv", "imu_t", "imu_f", "mq_t", "mq_k", "hcols", "attempts", "attempt_head"),
 )
 
 # The MEKF's packed arrays (mekf/kernels.py carves them; mekf/filter.py owns them). Its matrices are
 # row blocks n_cols(n) wide (mekf.kernels.buffer_shapes); its attitude history replaces the IMU ring.
 MEKF_PACK = PackPlan(
     ("x", "prm", "acc", "wk", "var_min", "var_max", "P", "hist_q", "mq_z", "mq_r", "wm", "hist_a"),
-    ("lay", "iv", "hist_t", "mq_t", "mq_k", "hcols", "status"),
+    ("lay", "iv", "hist_t", "mq_t", "mq_k", "hcols", "status", "attempts", "attempt_head"),
 )

@@ -51,6 +51,30 @@ def status_dtype(float_dtype=np.float64) -> np.dtype:
 FUSION_STATUS = status_dtype(np.float64)
 
 
+def attempt_dtype(float_dtype=np.float64) -> np.dtype:
+    """One fusion attempt as the attempt ring keeps it (core/attempts.py): the status record's
+    per-attempt fields, floats in the filter's dtype. Every field is 8-byte aligned and the size a
+    multiple of 8, so the ring lives in int64 words of a packed buffer like the status array.
+
+    ``kind`` is the MEAS_KINDS index, ``fused`` 1 or 0, ``flags`` the FUSE_* bits; fields the
+    attempt did not reach are NaN (see ``attempts.attempt_put``)."""
+    f = np.dtype(float_dtype)
+    return np.dtype(
+        [
+            ("innov", f, (MAX_MEAS_DIM,)),        # y = z - h(x̂), first ``dim`` used
+            ("innov_var", f, (MAX_MEAS_DIM,)),    # diag(S)
+            ("test_ratio", f),                    # NIS / gate_sigma² (MEKF norm gate: |Δ‖f‖| / gate)
+            ("nis", f),                           # yᵀ S⁻¹ y
+            ("t_us", np.int64),                   # the measurement's sample time
+            ("kind", np.int64),
+            ("dim", np.int64),
+            ("flags", np.int64),
+            ("fused", np.int64),
+        ],
+        align=True,
+    )
+
+
 def new_status(float_dtype=np.float64) -> np.ndarray:
     st = np.zeros(len(MEAS_KINDS), dtype=status_dtype(float_dtype))
     st["t_fused_us"] = -1

@@ -1,7 +1,8 @@
 """Read-only views of a navigation filter's published state, shared by ``Eskf`` and ``Inekf``.
 
 The mixin needs ``xo`` (the current-time nominal state, storage order of ``layout``), ``P``,
-``iv`` (the int vector of params.py) and ``layout``. Views are not writeable, so callers cannot
+``iv`` (the int vector of params.py), ``layout`` and the attempt ring ``_att``, ``_ah``
+(core/attempts.py). Views are not writeable, so callers cannot
 change filter state by accident; they follow the filter as it runs (no copies). With the filter's
 ``imu``/``push``/``initialise``/``warmup`` it makes up ``estimator.api.NavFilter``.
 """
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from estimator.core.attempts import drain_ring, ring_counters
 from estimator.core.params import INT_NAMES, IV
 from estimator.core.snapshot import fill_snapshot
 
@@ -48,7 +50,12 @@ class NavStateViews:
         return self._ro(self.xo[self.layout.x[name]])
 
     def counters(self) -> dict[str, int]:
-        return {k: int(self.iv[IV[k]]) for k in INT_NAMES if k.startswith("n_")}
+        return {**{k: int(self.iv[IV[k]]) for k in INT_NAMES if k.startswith("n_")}, **ring_counters(self._ah)}
+
+    def drain_attempts(self, out) -> int:
+        """Move the fusion attempts recorded since the last call into ``out`` (``attempt_dtype`` of
+        the filter's dtype, oldest first, as many as fit); returns how many (core/attempts.py)."""
+        return drain_ring(self._att, self._ah, out)
 
     # ---------------------------------------------------------------- estimator.api.NavFilter
     estimates_position = True

@@ -27,7 +27,8 @@ from estimator.core.kernel_common import status_words
 from estimator.core.layout import ESKF_PACK, StateLayout, eskf_layout
 from estimator.core.params import IV, N_INTS, N_PARAMS, PRM, new_ints
 from estimator.core.snapshot import empty_snapshot, nav_snapshot
-from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, new_status, status_dtype
+from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_words
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, attempt_dtype, new_status, status_dtype
 from estimator.core.views import NavStateViews
 from estimator.eskf import kernels as K
 from estimator.eskf.iterated_update import IEKF_MODES
@@ -165,7 +166,8 @@ class Eskf(NavStateViews):
                   "imu_d": (ni, K.IMU_COLS), "mq_z": (nq, MAX_MEAS_DIM), "mq_r": (nq, MAX_MEAS_DIM),
                   "wk": K.work_shape(n, L.nx), "lay": L.lay.shape, "iv": (N_INTS,), "imu_t": (ni,),
                   "mq_t": (nq,), "mq_k": (nq,), "hcols": (2 * K.MAX_HCOLS,), "imu_f": (ni,),
-                  "status": (status_words(len(MEAS_KINDS), dtype),)}
+                  "status": (status_words(len(MEAS_KINDS), dtype),),
+                  "attempts": (attempt_words(ATTEMPT_RING_LEN, dtype),), "attempt_head": (AH_LEN,)}
         # every kernel array is a view of two buffers (layout.ESKF_PACK): one call from Python then
         # unboxes two arrays, not nineteen
         self._fb, self._ib, v = ESKF_PACK.allocate(dtype, shapes)
@@ -175,6 +177,7 @@ class Eskf(NavStateViews):
         self.lay, self.iv, self.imu_t, self.mq_t = v["lay"], v["iv"], v["imu_t"], v["mq_t"]
         self.mq_k, self.hcols, self.imu_f = v["mq_k"], v["hcols"], v["imu_f"]
         self.status = v["status"].view(status_dtype(dtype))
+        self._att, self._ah = v["attempts"].view(attempt_dtype(dtype)), v["attempt_head"]   # core/attempts.py
         self.lay[:] = L.lay
         self.iv[:] = new_ints()
         self.x[L.x["att"].start] = 1.0

@@ -26,6 +26,7 @@ output-predictor does) and advanced by one sample otherwise.
 import numpy as np
 from numba import njit
 
+from estimator.core.attempts import attempt_capture, attempt_view
 from estimator.core.horizon import (
     HZ_DONE,
     HZ_FLUSH,
@@ -437,16 +438,20 @@ def _repropagate(x, xo, lay, prm, iv, imu_t, imu_d):
 
 
 @njit(cache=True)
-def _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated):
+def _fuse_controlled(x, P, Pw, prm, lay, iv, st, att, ah, wk, hcols, kind, t_us, z, r, var_min, var_max,
+                     iterated):
     """``fuse_one`` under the aiding control of eskf/aid_control.py: the magnetometer in its current
-    mode, and the continue / reset / fallback decision after a GNSS or magnetometer attempt."""
+    mode, and the continue / reset / fallback decision after a GNSS or magnetometer attempt. The
+    attempt's status record goes to the attempt ring (att, ah; core/attempts.py)."""
     HP, Kt, Bt, S, G, Hc, R, u, y = _work_views(wk)
     if kind == MEAS_MAG and iv[IV_MAG_MODE] != 0:
         code = mag_fallback_fuse(x, P, prm, lay, st, iv, hcols, t_us, z, r, prm[PRM_GATE0 + kind], var_min,
                                  var_max, HP, Kt, Bt, S, G, Hc, R, u, y, Pw[0])
         if code != -1:
+            attempt_capture(att, ah, st)
             return code
     code = fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated)
+    attempt_capture(att, ah, st)
     if is_gnss(kind):
         gnss_control(x, P, prm, lay, iv, kind, t_us, z, r, code, y, Hc, hcols, R)
     elif kind == MEAS_MAG:
@@ -456,7 +461,7 @@ def _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, kind, t_us, z, r, va
 
 @njit(cache=True, inline="always")   # compiled inside eskf_imu (and eskf_run_batch): one level fewer
 def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-              st, wk, hcols, var_min, var_max, imu_f, t_us, g0, g1, g2, a0, a1, a2, iterated):
+              st, att, ah, wk, hcols, var_min, var_max, imu_f, t_us, g0, g1, g2, a0, a1, a2, iterated):
     """Accept one IMU sample (sample time t_us, gyro rad/s, accel m/s², body FRD).
 
     The driver of the horizon engine (core/horizon.py, gaps split at every queued measurement):
@@ -486,7 +491,7 @@ def eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, m
             break
         if ev == HZ_FUSE:
             _flush_cov(x, P, Pw, lay, prm, iv, acc)
-            _fuse_controlled(x, P, Pw, prm, lay, iv, st, wk, hcols, mq_k[s], mq_t[s], mq_z[s], mq_r[s],
+            _fuse_controlled(x, P, Pw, prm, lay, iv, st, att, ah, wk, hcols, mq_k[s], mq_t[s], mq_z[s], mq_r[s],
                              var_min, var_max, iterated)
             hz_fused(iv, mq_t, mq_k, s)
             nfused += 1
@@ -560,14 +565,17 @@ def eskf_predict_batch(x, P, Pw, prm, lay, imu, dt):
 
 
 @njit(cache=True)
-def eskf_fuse_now(x, P, Pw, prm, lay, st, wk, hcols, var_min, var_max, kind, t_us, z, r, iterated):
-    """Fuse one measurement into (x, P) immediately (no delay handling). Returns the FUSE_* code."""
-    return fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated)
+def eskf_fuse_now(x, P, Pw, prm, lay, st, att, ah, wk, hcols, var_min, var_max, kind, t_us, z, r, iterated):
+    """Fuse one measurement into (x, P) immediately (no delay handling). Returns the FUSE_* code;
+    the attempt goes to the attempt ring (att, ah)."""
+    code = fuse_one(x, P, Pw, prm, lay, st, wk, hcols, kind, t_us, z, r, var_min, var_max, iterated)
+    attempt_capture(att, ah, st)
+    return code
 
 
 @njit(cache=True)
 def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-                   st, wk, hcols, var_min, var_max, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
+                   st, att, ah, wk, hcols, var_min, var_max, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
     """Run len(t_imu) IMU steps in one compiled call (replay, benchmarks, allocation tests).
 
     Measurement j is queued just before IMU step ``m_at[j]`` (its arrival), with sample time
@@ -581,7 +589,7 @@ def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq
             eskf_push_meas(iv, mq_t, mq_k, mq_z, mq_r, m_kind[j], m_t[j], m_z[j], m_r[j], m_dim[j])
             j += 1
         r = eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-                      st, wk, hcols, var_min, var_max, imu_f, t_imu[k],
+                      st, att, ah, wk, hcols, var_min, var_max, imu_f, t_imu[k],
                       imu[k, 0], imu[k, 1], imu[k, 2], imu[k, 3], imu[k, 4], imu[k, 5], iterated)
         if r > 0:
             total += r
@@ -600,7 +608,7 @@ S_X, S_XO, S_PRM, S_ACC, S_VMIN, S_VMAX = (_S[k] for k in ("x", "xo", "prm", "ac
 S_P, S_PW, S_IMUD, S_MQZ, S_MQR, S_WK = (_S[k] for k in ("P", "Pw", "imu_d", "mq_z", "mq_r", "wk"))
 S_LAY, S_IV, S_IMUT, S_MQT, S_MQK, S_HC, S_ST = (_S[k] for k in ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols",
                                                                  "status"))
-S_IMUF = _S["imu_f"]
+S_IMUF, S_ATT, S_AH = _S["imu_f"], _S["attempts"], _S["attempt_head"]
 
 
 @njit(cache=True)
@@ -610,7 +618,7 @@ def unpack(fb, ib):
     return (x, fvec(fb, ib, S_XO), fmat(fb, ib, S_P), fmat(fb, ib, S_PW), fvec(fb, ib, S_PRM), ivec(ib, S_LAY),
             ivec(ib, S_IV), fvec(fb, ib, S_ACC), ivec(ib, S_IMUT), fmat(fb, ib, S_IMUD), ivec(ib, S_MQT),
             ivec(ib, S_MQK), fmat(fb, ib, S_MQZ), fmat(fb, ib, S_MQR), status_view(ivec(ib, S_ST), x),
-            fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN), fvec(fb, ib, S_VMAX), ivec(ib, S_IMUF))
+            attempt_view(ivec(ib, S_ATT), x), ivec(ib, S_AH), fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN), fvec(fb, ib, S_VMAX), ivec(ib, S_IMUF))
 
 
 @njit(cache=True, _nrt=False, inline="always")   # views only: one compiled level fewer
@@ -620,7 +628,8 @@ def _unpack_nonrt(fb, ib):
     return (x, fvec_nonrt(fb, ib, S_XO), fmat_nonrt(fb, ib, S_P), fmat_nonrt(fb, ib, S_PW), fvec_nonrt(fb, ib, S_PRM),
             ivec_nonrt(ib, S_LAY), ivec_nonrt(ib, S_IV), fvec_nonrt(fb, ib, S_ACC), ivec_nonrt(ib, S_IMUT),
             fmat_nonrt(fb, ib, S_IMUD), ivec_nonrt(ib, S_MQT), ivec_nonrt(ib, S_MQK), fmat_nonrt(fb, ib, S_MQZ),
-            fmat_nonrt(fb, ib, S_MQR), status_view(ivec_nonrt(ib, S_ST), x), fmat_nonrt(fb, ib, S_WK),
+            fmat_nonrt(fb, ib, S_MQR), status_view(ivec_nonrt(ib, S_ST), x),
+            attempt_view(ivec_nonrt(ib, S_ATT), x), ivec_nonrt(ib, S_AH), fmat_nonrt(fb, ib, S_WK),
             ivec_nonrt(ib, S_HC), fvec_nonrt(fb, ib, S_VMIN), fvec_nonrt(fb, ib, S_VMAX), ivec_nonrt(ib, S_IMUF))
 
 
@@ -628,10 +637,10 @@ def _unpack_nonrt(fb, ib):
 def eskf_imu(fb, ib, t_us, gyro, accel, iterated):
     """``eskf_step`` on the packed buffers: one IMU sample (µs; gyro rad/s, accel m/s², body FRD,
     3-vectors of any float dtype, cast to the filter dtype inside)."""
-    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax, imu_f = \
-        _unpack_nonrt(fb, ib)
-    return eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax,
-                     imu_f, t_us, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2], iterated)
+    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, att, ah, wk, hcols, vmin, vmax, \
+        imu_f = _unpack_nonrt(fb, ib)
+    return eskf_step(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, att, ah, wk, hcols,
+                     vmin, vmax, imu_f, t_us, gyro[0], gyro[1], gyro[2], accel[0], accel[1], accel[2], iterated)
 
 
 _fv, _fm, _iv = fvec_nonrt, fmat_nonrt, ivec_nonrt     # short names for the entry points below
@@ -670,15 +679,16 @@ def eskf_fuse_packed(fb, ib, kind, t_us, z, r, iterated):
     """``eskf_fuse_now`` on the packed buffers: fused at once, no delay handling. z, r: the
     measurement's values and variances in the filter dtype (length ≥ its dimension)."""
     x = _fv(fb, ib, S_X)
-    return fuse_one(x, _fm(fb, ib, S_P), _fm(fb, ib, S_PW), _fv(fb, ib, S_PRM), _iv(ib, S_LAY),
-                    status_view(_iv(ib, S_ST), x), _fm(fb, ib, S_WK), _iv(ib, S_HC), kind, t_us, z, r,
-                    _fv(fb, ib, S_VMIN), _fv(fb, ib, S_VMAX), iterated)
+    return eskf_fuse_now(x, _fm(fb, ib, S_P), _fm(fb, ib, S_PW), _fv(fb, ib, S_PRM), _iv(ib, S_LAY),
+                         status_view(_iv(ib, S_ST), x), attempt_view(_iv(ib, S_ATT), x), _iv(ib, S_AH),
+                         _fm(fb, ib, S_WK), _iv(ib, S_HC), _fv(fb, ib, S_VMIN), _fv(fb, ib, S_VMAX), kind, t_us, z, r,
+                         iterated)
 
 
 @njit(cache=True, _nrt=False)
 def eskf_run_batch_packed(fb, ib, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
     """``eskf_run_batch`` on the packed buffers."""
-    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols, vmin, vmax, imu_f = \
-        _unpack_nonrt(fb, ib)
-    return eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, wk, hcols,
+    x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, att, ah, wk, hcols, vmin, vmax, \
+        imu_f = _unpack_nonrt(fb, ib)
+    return eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r, st, att, ah, wk, hcols,
                           vmin, vmax, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated)

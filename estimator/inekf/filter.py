@@ -28,7 +28,7 @@ import numpy as np
 from estimator.core.align import initial_covariance, initial_nominal
 from estimator.core.layout import INEKF_PACK, Block, StateLayout
 from estimator.core.params import IV, PRM
-from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, new_status
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, attempt_dtype, new_status
 from estimator.core.views import NavStateViews
 from estimator.eskf.filter import EskfConfig, apply_common_config, variance_limits
 from estimator.inekf import kernels as K
@@ -86,7 +86,7 @@ class Inekf(NavStateViews):
         self.dtype = dtype
         n, nx, ni, nq = L.ndx, L.nx, cfg.imu_buffer, cfg.meas_queue
         # named views into the packed buffers (layout.INEKF_PACK; the kernels carve the same views)
-        self._fb, self._ib, v = INEKF_PACK.allocate(dtype, K.buffer_shapes(nx, n, ni, nq))
+        self._fb, self._ib, v = INEKF_PACK.allocate(dtype, K.buffer_shapes(nx, n, ni, nq, dtype))
         self.x, self.xo, self.xc, self.xoc, self.acc = v["x"], v["xo"], v["xc"], v["xoc"], v["acc"]
         self.origin = self.acc[K.ACC_ORG:K.ACC_ORG + 3]
         self.prm, self.var_min, self.var_max, self.P = v["prm"], v["var_min"], v["var_max"], v["P"]
@@ -96,6 +96,7 @@ class Inekf(NavStateViews):
         self.mq_k[:] = -1
         self.iv[IV["meas_queue_min_us"]] = np.iinfo(np.int64).max
         self.status = new_status(dtype)
+        self._att, self._ah = v["attempts"].view(attempt_dtype(dtype)), v["attempt_head"]   # core/attempts.py
         self.x[L.x["att"].start] = 1.0
         self.xo[:] = self.x
         # the ESKF's per-block variance floors and ceilings (same block names and units)

@@ -84,6 +84,7 @@ Python class holds the plan's named numpy views into the same memory.
 import numpy as np
 from numba import njit
 
+from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_capture, attempt_view, attempt_words
 from estimator.core.horizon import (
     HZ_DONE,
     HZ_FUSE,
@@ -160,6 +161,7 @@ S_VMIN, S_VMAX, S_P, S_WK, S_IMUD, S_MQZ, S_MQR = (_S[k] for k in ("var_min", "v
                                                                    "mq_r"))
 S_LAY, S_IV, S_IMUT, S_IMUF, S_MQT, S_MQK, S_HC = (_S[k] for k in ("lay", "iv", "imu_t", "imu_f", "mq_t", "mq_k",
                                                                    "hcols"))
+S_ATT, S_AH = _S["attempts"], _S["attempt_head"]
 
 
 @njit(cache=True)
@@ -210,12 +212,14 @@ def work_size(n: int) -> int:
 
 
 
-def buffer_shapes(nx: int, n: int, n_imu: int, n_meas: int) -> dict[str, tuple[int, ...]]:
-    """The shapes of the packed arrays (layout.INEKF_PACK.allocate takes them)."""
+def buffer_shapes(nx: int, n: int, n_imu: int, n_meas: int, dtype) -> dict[str, tuple[int, ...]]:
+    """The shapes of the packed arrays (layout.INEKF_PACK.allocate takes them); ``dtype`` the float
+    dtype (the attempt ring's records hold floats of it)."""
     return {"x": (nx,), "xo": (nx,), "xc": (N_COMP,), "xoc": (N_COMP,), "acc": (ACC_LEN,), "prm": (N_PARAMS,),
             "var_min": (n,), "var_max": (n,), "P": (n, n), "wk": (work_size(n),), "imu_d": (n_imu, 6),
             "mq_z": (n_meas, MAX_MEAS_DIM), "mq_r": (n_meas, MAX_MEAS_DIM), "lay": (N_LAY,), "iv": (N_INTS,),
-            "imu_t": (n_imu,), "imu_f": (n_imu,), "mq_t": (n_meas,), "mq_k": (n_meas,), "hcols": (MAX_HCOLS,)}
+            "imu_t": (n_imu,), "imu_f": (n_imu,), "mq_t": (n_meas,), "mq_k": (n_meas,), "hcols": (MAX_HCOLS,),
+            "attempts": (attempt_words(ATTEMPT_RING_LEN, dtype),), "attempt_head": (AH_LEN,)}
 
 
 @njit(cache=True)
@@ -1053,6 +1057,7 @@ def _cov_packed(fb, ib, gap_dt):
 def _fuse_due(fb, ib, st):
     """Fuse, oldest first, every queued measurement the engine says is due at the horizon. Returns the count."""
     x, xo, acc, prm, var_min, var_max, P, wk, imu_d, mq_z, mq_r, lay, iv, imu_t, mq_t, mq_k, hcols = _views(fb, ib)
+    att, ah = attempt_view(ivec(ib, S_ATT), x), ivec(ib, S_AH)      # the attempt ring (core/attempts.py)
     org = acc[ACC_ORG:ACC_ORG + 3]
     nf = 0
     while True:
@@ -1062,6 +1067,7 @@ def _fuse_due(fb, ib, st):
         _flush_cov(x, P, lay, prm, iv, acc, wk)
         fuse_one(x, P, prm, lay, org, st, wk, hcols, mq_k[best], mq_t[best], mq_z[best], mq_r[best],
                  var_min, var_max)
+        attempt_capture(att, ah, st)
         hz_fused(iv, mq_t, mq_k, best)
         nf += 1
     return nf

@@ -26,9 +26,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from estimator.core.align import euler_to_quat_np, heading_from_mag, tilt_from_accel
+from estimator.core.attempts import drain_ring, ring_counters
 from estimator.core.layout import MEKF_PACK, StateLayout, mekf_layout
 from estimator.core.params import IV, MEKF_INT_NAMES, MIV, MPRM, N_MEKF_INTS, N_MEKF_PARAMS
-from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, status_dtype
+from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, attempt_dtype, status_dtype
 from estimator.mekf import kernels as K
 
 DEG = np.pi / 180.0
@@ -117,6 +118,7 @@ class Mekf:
         self.var_min, self.var_max = v["var_min"], v["var_max"]
         self.lay, self.iv, self.hist_t, self.mq_t = v["lay"], v["iv"], v["hist_t"], v["mq_t"]
         self.mq_k, self.hcols, self.status = v["mq_k"], v["hcols"], v["status"]
+        self._att, self._ah = v["attempts"].view(attempt_dtype(dtype)), v["attempt_head"]   # core/attempts.py
         self.lay[:] = L.lay
         self.x[L.x["att"].start] = 1.0
         self.mq_k[:] = -1
@@ -379,7 +381,13 @@ class Mekf:
         return self._ro(self.x[self.layout.x[name]])
 
     def counters(self) -> dict[str, int]:
-        return {k: int(self.iv[MIV[k]]) for k in MEKF_INT_NAMES if k.startswith("n_") and k not in _ESKF_ONLY}
+        return {**{k: int(self.iv[MIV[k]]) for k in MEKF_INT_NAMES if k.startswith("n_") and k not in _ESKF_ONLY},
+                **ring_counters(self._ah)}
+
+    def drain_attempts(self, out) -> int:
+        """Move the fusion attempts recorded since the last call into ``out`` (oldest first, as many as
+        fit; ``attempt_dtype`` of the filter's dtype); returns how many (core/attempts.py)."""
+        return drain_ring(self._att, self._ah, out)
 
 
 def _quat_to_rot_np(q) -> np.ndarray:

@@ -91,6 +91,7 @@ from estimator.core.kernel_common import (
     status_view,
     status_words,
 )
+from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_capture, attempt_view, attempt_words
 from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG, MEKF_PACK
 from estimator.core.params import (
     IV_BAD_DT,
@@ -568,6 +569,7 @@ S_X, S_PRM, S_ACC, S_WK, S_VMIN, S_VMAX = (_S[k] for k in ("x", "prm", "acc", "w
 S_P, S_HQ, S_MQZ, S_MQR, S_WM, S_HA = (_S[k] for k in ("P", "hist_q", "mq_z", "mq_r", "wm", "hist_a"))
 S_LAY, S_IV, S_HT, S_MQT, S_MQK, S_HC, S_ST = (_S[k] for k in ("lay", "iv", "hist_t", "mq_t", "mq_k", "hcols",
                                                                  "status"))
+S_ATT, S_AH = _S["attempts"], _S["attempt_head"]
 
 
 def buffer_shapes(n: int, nx: int, n_params: int, n_ints: int, n_lay: int, history: int, n_meas: int,
@@ -578,7 +580,8 @@ def buffer_shapes(n: int, nx: int, n_params: int, n_ints: int, n_lay: int, histo
             "var_max": (n,), "P": (n, nc), "hist_q": (history, nc), "mq_z": (n_meas, nc), "mq_r": (n_meas, nc),
             "wm": (work_rows(n), nc), "hist_a": (history, nc), "lay": (n_lay,), "iv": (n_ints,),
             "hist_t": (history,), "mq_t": (n_meas,), "mq_k": (n_meas,), "hcols": (MAX_HCOLS,),
-            "status": (status_words(n_status, dtype),)}
+            "status": (status_words(n_status, dtype),),
+            "attempts": (attempt_words(ATTEMPT_RING_LEN, dtype),), "attempt_head": (AH_LEN,)}
 
 
 @njit(cache=True, _nrt=False, inline="always")   # inlined into the _nrt=False entry points only
@@ -594,7 +597,8 @@ def _unpack(fb, ib):
     return (x, P, fvec_nonrt(fb, ib, S_PRM), ivec_nonrt(ib, S_LAY), ivec_nonrt(ib, S_IV), fvec_nonrt(fb, ib, S_ACC),
             ivec_nonrt(ib, S_HT), fmat_nonrt(fb, ib, S_HQ), fmat_nonrt(fb, ib, S_HA), ivec_nonrt(ib, S_MQT),
             ivec_nonrt(ib, S_MQK), fmat_nonrt(fb, ib, S_MQZ), fmat_nonrt(fb, ib, S_MQR), st, ivec_nonrt(ib, S_HC),
-            fvec_nonrt(fb, ib, S_VMIN), fvec_nonrt(fb, ib, S_VMAX), wv)
+            fvec_nonrt(fb, ib, S_VMIN), fvec_nonrt(fb, ib, S_VMAX), wv, attempt_view(ivec_nonrt(ib, S_ATT), x),
+            ivec_nonrt(ib, S_AH))
 
 
 # --------------------------------------------------------------------------------------------
@@ -602,8 +606,9 @@ def _unpack(fb, ib):
 # --------------------------------------------------------------------------------------------
 @njit(cache=True)
 def _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max,
-          wv, t_us, gx, gy, gz, ax, ay, az):
-    """One IMU sample on explicit arrays (gx..az already in the filter dtype); see ``mekf_step``."""
+          wv, att, ah, t_us, gx, gy, gz, ax, ay, az):
+    """One IMU sample on explicit arrays (gx..az already in the filter dtype); see ``mekf_step``.
+    Every fusion attempt's status record goes to the attempt ring (att, ah; core/attempts.py)."""
     T = x.dtype.type
     if not imu_sample_ok(prm, gx, gy, gz, ax, ay, az):
         iv[IV_BAD_IMU] += 1
@@ -730,6 +735,7 @@ def _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_
             _grav_inputs(prm, iv, t_us)
             mekf_fuse(x, P, prm, lay, iv, acc, hist_t, hist_q, st, hcols, var_min, var_max, wv,
                       kg, t_us, zt, rr)
+            attempt_capture(att, ah, st)
             nfused += 1
 
     # ---- queued measurements whose sample time has been reached, oldest first ----
@@ -741,6 +747,7 @@ def _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_
             _grav_inputs(prm, iv, mq_t[best])
         mekf_fuse(x, P, prm, lay, iv, acc, hist_t, hist_q, st, hcols, var_min, var_max, wv,
                   mq_k[best], mq_t[best], mq_z[best], mq_r[best])
+        attempt_capture(att, ah, st)
         mq_k[best] = -1
         iv[MIV_MQ_COUNT] -= 1
         nfused += 1
@@ -756,11 +763,11 @@ def mekf_step(fb, ib, t_us, gyro, accel):
     Returns the number of fusions attempted (≥ 0), or −1 if the sample was rejected (non-finite,
     out of range, or dt ≤ 0; counted, nothing else changes). gyro/accel: float64 3-vectors.
     """
-    x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv = \
-        _unpack(fb, ib)
+    x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv, att, \
+        ah = _unpack(fb, ib)
     T = x.dtype.type
     return _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max,
-                 wv, t_us, T(gyro[0]), T(gyro[1]), T(gyro[2]), T(accel[0]), T(accel[1]), T(accel[2]))
+                 wv, att, ah, t_us, T(gyro[0]), T(gyro[1]), T(gyro[2]), T(accel[0]), T(accel[1]), T(accel[2]))
 
 
 @njit(cache=True)
@@ -846,8 +853,8 @@ def mekf_velocity_fix(fb, ib, t_us, v0, v1, v2, var_v, var_f, window_us):
     Returns the FUSE_* code of the fusion (≥ 0), −2 if the fix only started the sums or an
     interval, −3 if it fell inside the current one, or −1 if it was refused or late.
     """
-    x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv = \
-        _unpack(fb, ib)
+    x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv, att, \
+        ah = _unpack(fb, ib)
     T = x.dtype.type
     if iv[IV_INIT] == 0:
         return RET_REJECTED
@@ -905,6 +912,7 @@ def mekf_velocity_fix(fb, ib, t_us, v0, v1, v2, var_v, var_f, window_us):
         kg = np.int64(KIND_GRAV_WINDOW)
         code = mekf_fuse(x, P, prm, lay, iv, acc, hist_t, hist_q, st, hcols, var_min, var_max, wv,
                          kg, t2, zt, rr)
+        attempt_capture(att, ah, st)
     # the body velocity at t₂, v_b = R(q̂(t₂))ᵀ v, held for an outage (_grav_inputs):
     # q̂(t₂) = q̂ ⊗ ΔQ⁻¹, ΔQ = q_dr(t₂)⁻¹ ⊗ q_dr(now)
     q1, q2, R = wv[13], wv[14], wv[9]
@@ -963,15 +971,15 @@ def mekf_run_batch(fb, ib, t_arr, gyro, accel, q_out):
     ``grav_every`` = 1 every step is a predict plus a 3-D gravity update. Returns fusions attempted.
     The views are carved once per call, not per sample.
     """
-    x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv = \
-        _unpack(fb, ib)
+    x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min, var_max, wv, att, \
+        ah = _unpack(fb, ib)
     T = x.dtype.type
     ia = lay[2 * BLK_ATT]
     rec = q_out.shape[0] >= t_arr.shape[0]
     nf = 0
     for k in range(t_arr.shape[0]):
         r = _step(x, P, prm, lay, iv, acc, hist_t, hist_q, hist_a, mq_t, mq_k, mq_z, mq_r, st, hcols, var_min,
-                  var_max, wv, t_arr[k], T(gyro[k, 0]), T(gyro[k, 1]), T(gyro[k, 2]),
+                  var_max, wv, att, ah, t_arr[k], T(gyro[k, 0]), T(gyro[k, 1]), T(gyro[k, 2]),
                   T(accel[k, 0]), T(accel[k, 1]), T(accel[k, 2]))
         if r > 0:
             nf += r

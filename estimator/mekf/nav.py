@@ -67,6 +67,7 @@ class MekfNav:
         self._t_mag_us = None
         self.imu = m.imu                      # bound once: the 1 kHz path pays no adapter frame
         self.warmup = m.warmup
+        self.drain_attempts = m.drain_attempts
 
     # ---------------------------------------------------------------- inputs
     def initialise(self, t_us: int, accel_mean_b, mag_b, p_ned_m=None, v_ned_mps=None,

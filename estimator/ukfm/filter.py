@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from estimator.core.align import initial_covariance, initial_nominal
+from estimator.core.attempts import AttemptRing, ring_counters
 from estimator.core.kernel_common import imu_sample_ok
 from estimator.core.params import PRM
 from estimator.core.snapshot import fill_snapshot
@@ -53,6 +54,7 @@ class UkfmFilter:
         self.xo = np.zeros(L.nx, self.dtype)  # current-time output state
         self.xo[L.x["att"].start] = 1.0
         self.status = new_status(self.dtype)
+        self._ring = AttemptRing(self.dtype)  # every fusion attempt's record (core/attempts.py)
         n = c.imu_buffer
         self._rt = np.zeros(n, np.int64)
         self._rd = np.zeros((n, 6))
@@ -93,7 +95,12 @@ class UkfmFilter:
         return self.xo[self.layout.x[name]]
 
     def counters(self) -> dict[str, int]:
-        return dict(self._n)
+        return {**self._n, **ring_counters(self._ring.ah)}
+
+    def drain_attempts(self, out) -> int:
+        """Move the fusion attempts recorded since the last call into ``out`` (oldest first, as many as
+        fit; ``attempt_dtype`` of the filter's dtype); returns how many (core/attempts.py)."""
+        return self._ring.drain(out)
 
     @property
     def has_mag_bias(self) -> bool:
@@ -122,6 +129,7 @@ class UkfmFilter:
         w.start(self.x.copy(), np.eye(self.layout.ndx))
         w.predict(np.zeros(3), np.array([0.0, 0.0, -9.8]), 0.01)
         w.fuse("baro", (0.0,), (1.0,))
+        AttemptRing(self.dtype, 2).capture(new_status(self.dtype))      # the ring's compiled capture
         xs = self.xo.copy()
         EK.nominal_step(xs, self.layout.lay, self.prm, 0.0, 0.0, 0.0, 0.0, 0.0, -9.8, self.dtype.type(0.001))
 
@@ -215,6 +223,7 @@ class UkfmFilter:
                 t_m, _, kind, z, var = self._queue.pop(0)
                 nf += 1
                 self._fuse(kind, t_m, z, var)
+                self._ring.capture(self.status)
         if nf:
             self._repropagate()
         return nf
