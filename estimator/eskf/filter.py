@@ -23,11 +23,11 @@ from functools import partial
 import numpy as np
 
 from estimator.core.align import initial_covariance, initial_nominal
+from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_words
 from estimator.core.kernel_common import status_words
 from estimator.core.layout import ESKF_PACK, StateLayout, eskf_layout
 from estimator.core.params import IV, N_INTS, N_PARAMS, PRM, new_ints
 from estimator.core.snapshot import empty_snapshot, nav_snapshot
-from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_words
 from estimator.core.status import MAX_MEAS_DIM, MEAS, MEAS_DIM, MEAS_KINDS, attempt_dtype, new_status, status_dtype
 from estimator.core.views import NavStateViews
 from estimator.eskf import kernels as K

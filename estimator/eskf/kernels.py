@@ -575,7 +575,8 @@ def eskf_fuse_now(x, P, Pw, prm, lay, st, att, ah, wk, hcols, var_min, var_max, 
 
 @njit(cache=True)
 def eskf_run_batch(x, xo, P, Pw, prm, lay, iv, acc, imu_t, imu_d, mq_t, mq_k, mq_z, mq_r,
-                   st, att, ah, wk, hcols, var_min, var_max, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim, iterated):
+                   st, att, ah, wk, hcols, var_min, var_max, imu_f, t_imu, imu, m_at, m_kind, m_t, m_z, m_r, m_dim,
+                   iterated):
     """Run len(t_imu) IMU steps in one compiled call (replay, benchmarks, allocation tests).
 
     Measurement j is queued just before IMU step ``m_at[j]`` (its arrival), with sample time
@@ -618,7 +619,8 @@ def unpack(fb, ib):
     return (x, fvec(fb, ib, S_XO), fmat(fb, ib, S_P), fmat(fb, ib, S_PW), fvec(fb, ib, S_PRM), ivec(ib, S_LAY),
             ivec(ib, S_IV), fvec(fb, ib, S_ACC), ivec(ib, S_IMUT), fmat(fb, ib, S_IMUD), ivec(ib, S_MQT),
             ivec(ib, S_MQK), fmat(fb, ib, S_MQZ), fmat(fb, ib, S_MQR), status_view(ivec(ib, S_ST), x),
-            attempt_view(ivec(ib, S_ATT), x), ivec(ib, S_AH), fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN), fvec(fb, ib, S_VMAX), ivec(ib, S_IMUF))
+            attempt_view(ivec(ib, S_ATT), x), ivec(ib, S_AH), fmat(fb, ib, S_WK), ivec(ib, S_HC), fvec(fb, ib, S_VMIN),
+            fvec(fb, ib, S_VMAX), ivec(ib, S_IMUF))
 
 
 @njit(cache=True, _nrt=False, inline="always")   # views only: one compiled level fewer

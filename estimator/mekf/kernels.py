@@ -79,6 +79,7 @@ source: every constant is built from the array dtype), no fastmath.
 import numpy as np
 from numba import njit
 
+from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_capture, attempt_view, attempt_words
 from estimator.core.kernel_common import (
     attitude_reset,
     fmat_nonrt,
@@ -91,7 +92,6 @@ from estimator.core.kernel_common import (
     status_view,
     status_words,
 )
-from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, attempt_capture, attempt_view, attempt_words
 from estimator.core.layout import BLK_ATT, BLK_BA, BLK_BG, MEKF_PACK
 from estimator.core.params import (
     IV_BAD_DT,
