@@ -215,12 +215,12 @@ def test_run_writes_float32_repr_exact(tmp_path):
     for kind, f in rep["fusion"].items():
         fused = [r for r in rows if r["kind"] == kind and r["fused"] == "1"]
         assert len(fused) == f["fused"]
-        vals = np.array([np.float32(r["nis"]) for r in fused], np.float32)
-        assert all(repr(float(np.float32(r["nis"]))) and f"{np.float32(r['nis']):.9g}" == r["nis"] for r in fused)
+        vals = [np.float32(r["nis"]) for r in fused]
+        assert all("%.9g" % float(v) == r["nis"] for v, r in zip(vals, fused, strict=True))   # round trip
         total = np.float32(0.0)
-        for v in vals:                           # the kernel's own float32 running sum
+        for v in vals:                           # the kernel's own float32 running sum, bit for bit
             total = np.float32(total + v)
-        assert float(total / np.float32(len(vals))) == pytest.approx(rep["nis"][kind]["mean"], rel=1e-6), kind
+        assert float(total) / len(vals) == rep["nis"][kind]["mean"], kind
 
 
 def test_innovation_log_writer_formats(tmp_path):
@@ -239,6 +239,20 @@ def test_innovation_log_writer_formats(tmp_path):
     assert lines[0] == HEADER
     assert lines[1] == "5,baro,1,,0.001,0.029999999999999999,1,0.10000000000000001,,,0.33333333333333331,,"
     assert lines[2] == "5,baro,0,nonfinite,,,1,,,,0.33333333333333331,,"
+
+
+# -------------------------------------------------------------------------------------------- bench
+def test_bench_innovations_alternates_on_and_off(tmp_path):
+    """The cost bench's shape (the figure itself is measured on the bench, not asserted here): the off
+    runs write no innovation log, the ratio is the median of the pairs'."""
+    from tools.bench_innovations import run_bench_innovations
+
+    out = tmp_path / "b.json"
+    assert run_bench_innovations(str(out), duration_s=4.0, n_pairs=2) == 0
+    (c,) = json.loads(out.read_text())["cases"]
+    assert c["filter"] == "eskf" and len(c["pairs"]) == 2 and c["rows"] > 100 and c["rows_off"] == 0
+    assert c["ratio_median"] == pytest.approx(float(np.median([a / b for a, b in c["pairs"]])))
+    assert 0 < c["kernel_capture_ns"] < 5000
 
 
 # ------------------------------------------------------------------------------------------- replay

@@ -11,7 +11,7 @@ What the switch leaves in on both sides: the kernels' per-attempt copy into the 
 ns per attempt, ~170 attempts per simulated second). ``kernel_capture_ns`` times that copy alone.
 
 JSON: ``{"cases": [{"filter", "duration_s", "pairs": [[rtf_on, rtf_off], ...], "ratio_median",
-"cost_pct", "rows", "kernel_capture_ns"}]}``.
+"cost_pct", "rows", "rows_off", "kernel_capture_ns"}]}`` (``rows_off``: 0, the off runs write no log).
 """
 
 from __future__ import annotations
@@ -53,24 +53,29 @@ def kernel_capture_ns(n: int = 200_000) -> float:
     return (time.process_time() - t0) / n * 1e9
 
 
-def run_bench_innovations(json_path: str | None, quick: bool = False, filters=("eskf",)) -> int:
+def run_bench_innovations(json_path: str | None, quick: bool = False, filters=("eskf",),
+                          duration_s: float | None = None, n_pairs: int | None = None) -> int:
+    """The bench (module docstring); ``duration_s`` / ``n_pairs`` override the run length and pair count
+    (default 30 s × 5, ``quick`` 10 s × 3)."""
     from hil.scenario import load_scenario
     from tools.compile_notice import warm_kernels
 
-    duration_s, n_pairs = (10.0, 3) if quick else (30.0, 5)
+    d0, p0 = (10.0, 3) if quick else (30.0, 5)
+    duration_s, n_pairs = duration_s or d0, n_pairs or p0
     sc = load_scenario("cruise")
     cases = []
     for name in filters:
         warm_kernels(name, "float64", quiet=True)
         _rtf(name, True, 2.0, sc)                 # first run: imports, plant and writer warm-up
-        pairs, rows = [], 0
+        pairs, rows, rows_off = [], 0, 0
         for _ in range(n_pairs):
             on, rows = _rtf(name, True, duration_s, sc)
-            off, _ = _rtf(name, False, duration_s, sc)
+            off, rows_off = _rtf(name, False, duration_s, sc)
             pairs.append([on, off])
         ratio = statistics.median(a / b for a, b in pairs)
         c = {"filter": name, "duration_s": duration_s, "pairs": pairs, "ratio_median": ratio,
-             "cost_pct": 100.0 * (1.0 - ratio), "rows": rows, "kernel_capture_ns": kernel_capture_ns()}
+             "cost_pct": 100.0 * (1.0 - ratio), "rows": rows, "rows_off": rows_off,
+             "kernel_capture_ns": kernel_capture_ns()}
         cases.append(c)
         print(f"{name:6s} {duration_s:4.0f} s × {n_pairs} pairs: RTF(on)/RTF(off) median {ratio:.4f} "
               f"(cost {c['cost_pct']:+.2f} %, bound {100 * (1 - BOUND_RATIO):.0f} %), {rows} rows, "
