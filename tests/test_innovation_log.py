@@ -144,6 +144,53 @@ def test_every_attempt_of_one_call_reaches_the_ring(name):
     assert f.counters()["n_attempt_overflow"] == 0 and f.counters()["n_attempt_unlogged"] == 0
 
 
+def _moved(f) -> np.ndarray:
+    return np.array([int(r["n_fused"] + r["n_rejected"]) for r in f.status])
+
+
+@pytest.mark.parametrize("name", sorted(FILTERS))
+def test_each_call_leaves_its_own_attempts_in_the_ring(name):
+    """A static vehicle fed at the firmware's rates (IMU 1 kHz, mag and baro 50 Hz, GNSS 5 Hz): after
+    every ``imu`` and every ``push`` the ring holds exactly the attempts that call made, kind by kind
+    (an attempt path that did not capture would show up one call late, or merged)."""
+    f, g, mag = _aligned(name)
+    out = np.zeros(64, attempt_dtype(f.x.dtype))
+    f.drain_attempts(out)
+    calls = {"imu": 0, "push": 0}
+    total = 0
+
+    def check(call):
+        nonlocal before, total
+        n = f.drain_attempts(out)
+        now = _moved(f)
+        got = np.bincount(out["kind"][:n], minlength=len(MEAS_KINDS))
+        assert np.array_equal(got, now - before), (call, got, now - before)
+        if n:
+            calls[call] += 1
+        total += n
+        before = now
+
+    before = _moved(f)
+    for k in range(60, 3000):
+        t = k * 1000
+        f.imu(t, np.zeros(3), g)
+        check("imu")
+        if k % 20 == 0:
+            f.push("mag", t, mag, np.full(3, 1e-4))
+            check("push")
+            f.push("baro", t, (0.0,), (0.25,))
+            check("push")
+        if k % 200 == 0:
+            f.push("gnss_pos", t, np.zeros(3), np.full(3, 0.25))
+            check("push")
+            f.push("gnss_vel", t, np.zeros(3), np.full(3, 0.01))
+            check("push")
+    assert total > 100 and calls["imu"] > 50
+    if name == "mekf":                  # its GNSS-velocity tilt reference fuses inside ``push``
+        assert calls["push"] >= 5
+    assert f.counters()["n_attempt_overflow"] == 0 and f.counters()["n_attempt_unlogged"] == 0
+
+
 # --------------------------------------------------------------------------------- whole runs, per filter
 def _read(path: Path) -> list[dict]:
     with path.open() as fh:
@@ -200,8 +247,11 @@ def test_run_innovation_log_agrees_with_report(runs, name):
         ratio = float(r["test_ratio"]) if r["test_ratio"] else math.nan
         # test ratios above 1 are exactly the gate rejections (the MEKF's norm gate has its own ratio)
         assert (ratio > 1.0) == (r["reason"] in ("gate", "accel_norm")), r
-        t_prev.setdefault(r["kind"], int(r["t_us"]))
-        t_prev[r["kind"]] = int(r["t_us"])
+        # attempt order: on the delayed horizon every measurement is fused at its sample time, oldest first
+        # (the MEKF fuses a velocity fix when it arrives, against its past attitude: per kind only)
+        key = r["kind"] if name == "mekf" else "all"
+        assert int(r["t_us"]) >= t_prev.get(key, -1), r
+        t_prev[key] = int(r["t_us"])
 
 
 def test_run_writes_float32_repr_exact(tmp_path):
