@@ -372,9 +372,9 @@ def test_packed_views_tile_the_two_buffers_and_match_the_kernel_views():
         assert np.shares_memory(v, base), name
         o = (v.__array_interface__["data"][0] - base.__array_interface__["data"][0]) // base.itemsize
         cover[o:o + v.size] += 1
-    st = f.status.view(np.int64)
-    o = (st.__array_interface__["data"][0] - ib.__array_interface__["data"][0]) // 8
-    cover_i[o:o + st.size] += 1
+    for st in (f.status.view(np.int64), f._att.view(np.int64), f._ah):    # status records, the attempt ring
+        o = (st.__array_interface__["data"][0] - ib.__array_interface__["data"][0]) // 8
+        cover_i[o:o + st.size] += 1
     assert np.all(cover_f == 1)
     assert np.all(cover_i[ESKF_PACK.header_len:] == 1) and np.all(cover_i[:ESKF_PACK.header_len] == 0)
     # the kernels carve the same arrays back from the header: mark each Python view, read it back in

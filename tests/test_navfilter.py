@@ -220,6 +220,9 @@ class FakeNav:
     def counters(self):
         return {"n_imu": sum(1 for c in self.calls if c[0] == "imu")}
 
+    def drain_attempts(self, out):
+        return 0                         # it fuses nothing: no attempts for the innovation log
+
 
 class _S:
     def __init__(self, **kw):
