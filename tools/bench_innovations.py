@@ -8,7 +8,7 @@ loop; the plant runs inline, so its CPU time counts on both sides). The figure i
 pairs of RTF(on) / RTF(off); the issue's bound is ≥ 0.95 (the log costs ≤ 5 %).
 
 What the switch leaves in on both sides: the kernels' per-attempt copy into the ring (a few tens of
-ns per attempt, ~170 attempts per simulated second). ``kernel_capture_ns`` times that copy alone.
+ns per attempt, ~110 attempts per simulated second). ``kernel_capture_ns`` times that copy alone.
 
 JSON: ``{"cases": [{"filter", "duration_s", "pairs": [[rtf_on, rtf_off], ...], "ratio_median",
 "cost_pct", "rows", "rows_off", "kernel_capture_ns"}]}`` (``rows_off``: 0, the off runs write no log).

@@ -25,7 +25,7 @@ that is not positive definite no NIS or test ratio; the MEKF's specific-force no
 or NIS (its test ratio is the norm test's, |‖f‖ − ‖ĥ‖| / gate).
 
 Nothing here allocates; a full ring drops the new row and counts it (the firmware drains long
-before: ``ATTEMPT_RING_LEN`` is ~5 s of attempts at the default sensor rates, it drains at half).
+before: ``ATTEMPT_RING_LEN`` is ~9 s of attempts at the default sensor rates, and it drains at half).
 Draining (``drain_ring``) runs in Python, outside the 1 kHz kernels, in two slice copies.
 """
 
@@ -42,7 +42,7 @@ from estimator.core.status import (
     attempt_dtype,
 )
 
-ATTEMPT_RING_LEN = 1024      # records; the default run makes ~170 attempts/s (GNSS 2 × 5 Hz, baro, mag)
+ATTEMPT_RING_LEN = 1024      # records; the default run makes ~110 attempts/s (GNSS 2 × 5 Hz, baro and mag 50 Hz)
 AH_WRITE, AH_READ, AH_OVERFLOW, AH_UNLOGGED, AH_SEEN = range(5)
 AH_LEN = AH_SEEN + len(MEAS_KINDS)
 

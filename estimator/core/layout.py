@@ -179,7 +179,8 @@ class PackPlan:
         return fb, ib, views
 
 
-# The ESKF's packed arrays (eskf/kernels.py carves them; eskf.py owns them).
+# The ESKF's packed arrays (eskf/kernels.py carves them; eskf.py owns them). In every plan ``attempts``
+# and ``attempt_head`` are the fusion-attempt ring (core/attempts.py), int64 words like ``status``.
 ESKF_PACK = PackPlan(
     ("x", "xo", "prm", "acc", "var_min", "var_max", "P", "Pw", "imu_d", "mq_z", "mq_r", "wk"),
     ("lay", "iv", "imu_t", "mq_t", "mq_k", "hcols", "status", "imu_f", "attempts", "attempt_head"),
