@@ -13,7 +13,9 @@ Every fusion attempt the filter makes (fused or rejected) lands in its attempt r
 (estimator/core/attempts.py); the task drains the ring into the innovation log
 (firmware_sim/innovation_log.py) in batches: before the attempts since the last drain can reach half
 the ring (counted from an upper bound, the fusions ``imu`` reports plus one per queued measurement),
-and at the end (``drain_attempts``). No row is lost at any sensor rate the ring can be drained at.
+and at the end (``drain_attempts``). Every attempt comes from a queued measurement or an IMU sample's
+fusions, so the ring holds at most half its size plus what arrives between two IMU samples (a few
+measurements; 512 would be needed to lose a row, which is then counted, ``n_attempt_overflow``).
 
 The task talks to its filter only through ``estimator.api.NavFilter``: it hands every filter the same
 navigation measurements, and a filter that is not a navigation filter says so there. The
