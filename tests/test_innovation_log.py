@@ -302,7 +302,8 @@ def test_bench_innovations_alternates_on_and_off(tmp_path):
     (c,) = json.loads(out.read_text())["cases"]
     assert c["filter"] == "eskf" and len(c["pairs"]) == 2 and c["rows"] > 100 and c["rows_off"] == 0
     assert c["ratio_median"] == pytest.approx(float(np.median([a / b for a, b in c["pairs"]])))
-    assert 0 < c["kernel_capture_ns"] < 5000
+    assert set(c["parts_ns"]) == {"imu_check", "push_step", "kernel_capture", "drain_half_ring"}
+    assert all(v > 0 for v in c["parts_ns"].values()) and 0 < c["accounted_pct"] < 100
 
 
 # ------------------------------------------------------------------------------------------- replay

@@ -1,17 +1,24 @@
 """``kfsitl bench innovations``: what the innovation log costs the 1 kHz loop.
 
-Runs the default scenario with the log on and off (``RunConfig.innovation_log``, i.e.
-``FirmwareConfig.innovation_log``: off, the estimator task never drains the attempt ring and writes no
-innovations.csv), alternating on / off in this process so that a host loaded by other work shifts both
-sides alike, and compares the real-time factor on process CPU time (``time.process_time`` over the
-loop; the plant runs inline, so its CPU time counts on both sides). The figure is the median over the
-pairs of RTF(on) / RTF(off); the issue's bound is ≥ 0.95 (the log costs ≤ 5 %).
+Two figures:
 
-What the switch leaves in on both sides: the kernels' per-attempt copy into the ring (a few tens of
-ns per attempt, ~110 attempts per simulated second). ``kernel_capture_ns`` times that copy alone.
+* **End to end**: the default scenario with the log on and off (``RunConfig.innovation_log``, i.e.
+  ``FirmwareConfig.innovation_log``: off, the estimator task never drains the attempt ring and writes no
+  innovations.csv), in this process, in pairs whose order alternates (on/off, off/on, ...) so that a
+  host loaded by other work shifts both sides alike; the real-time factor is on process CPU time
+  (``time.process_time`` over the loop; the plant runs inline, so its CPU time counts on both sides).
+  The figure is the median over the pairs of RTF(on) / RTF(off); the issue's bound is ≥ 0.95. On a
+  shared host single runs vary by ±20 %, so this median is only good to a few percent.
+* **Accounted**: the log's own work per simulated second, from its parts timed alone (each a median
+  of repeats, CPU time): the per-IMU-sample drain test and per-push budget step in the estimator task,
+  the kernels' per-attempt copy into the ring (``attempt_capture``, which runs on both sides of the
+  end-to-end pairs), and the batched drains (512 records copied out of the ring and kept), at the
+  run's measured attempt rate; as a share of the loop's CPU time per simulated second (1 / RTF(off)).
+  This is the figure to hold against the bound; the CSV is written after the loop.
 
 JSON: ``{"cases": [{"filter", "duration_s", "pairs": [[rtf_on, rtf_off], ...], "ratio_median",
-"cost_pct", "rows", "rows_off", "kernel_capture_ns"}]}`` (``rows_off``: 0, the off runs write no log).
+"cost_pct", "rows", "rows_off", "attempts_per_s", "parts_ns": {...}, "accounted_us_per_s",
+"accounted_pct"}]}`` (``rows_off`` is 0: the off runs write no log).
 """
 
 from __future__ import annotations
@@ -20,11 +27,13 @@ import json
 import statistics
 import tempfile
 import time
+import timeit
 from pathlib import Path
 
 import numpy as np
 
 BOUND_RATIO = 0.95
+IMU_HZ = 1000
 
 
 def _rtf(filter_name: str, on: bool, duration_s: float, scenario: dict) -> tuple[float, int]:
@@ -39,48 +48,88 @@ def _rtf(filter_name: str, on: bool, duration_s: float, scenario: dict) -> tuple
     return res.duration_s / res.loop_cpu_s, rows
 
 
-def kernel_capture_ns(n: int = 200_000) -> float:
-    """CPU ns of one ``attempt_capture`` (six records scanned, one copied) from compiled code."""
-    from estimator.core.attempts import AH_LEN, ATTEMPT_RING_LEN, bench_capture
+def _median_ns(fn, number: int, repeat: int = 7) -> float:
+    return statistics.median(timeit.repeat(fn, number=number, repeat=repeat, timer=time.process_time)) / number * 1e9
+
+
+def parts_ns() -> dict[str, float]:
+    """CPU ns of each part of the log's work (module docstring)."""
+    from estimator.core.attempts import AH_LEN, AH_READ, AH_WRITE, ATTEMPT_RING_LEN, AttemptRing, bench_capture
     from estimator.core.status import attempt_dtype, new_status
+    from firmware_sim.innovation_log import InnovationLog
 
     att = np.zeros(ATTEMPT_RING_LEN, attempt_dtype(np.float64))
     ah = np.zeros(AH_LEN, np.int64)
     st = new_status(np.float64)
     bench_capture(att, ah, st, 10)               # compile
-    t0 = time.process_time()
-    bench_capture(att, ah, st, n)
-    return (time.process_time() - t0) / n * 1e9
+    n = 200_000
+    capture = _median_ns(lambda: bench_capture(att, ah, st, n), 1) / n
+
+    class _Task:                                 # the estimator task's two new statements, as it runs them
+        fusions, _drain_at = 0, 512
+
+    task = _Task()
+    check = _median_ns(lambda: task.fusions >= task._drain_at, 200_000)
+
+    def step():
+        task._drain_at -= 1
+    push = _median_ns(step, 200_000)
+    ring, log = AttemptRing(np.float64), InnovationLog(np.float64, ATTEMPT_RING_LEN)
+    half = ATTEMPT_RING_LEN // 2
+
+    def drain():
+        ring.ah[AH_WRITE] = ring.ah[AH_READ] + half
+        log.take(ring.drain(log.buffer))
+        log._chunks.clear()                      # keep the bench's memory flat (a run keeps them)
+    return {"imu_check": check, "push_step": push, "kernel_capture": capture, "drain_half_ring": _median_ns(drain, 200)}
+
+
+def accounted(parts: dict, attempts_per_s: float, rtf_off: float) -> tuple[float, float]:
+    """(µs of log work per simulated second, its % of the loop's CPU time per simulated second)."""
+    from estimator.core.attempts import ATTEMPT_RING_LEN
+
+    pushes_per_s = attempts_per_s                # every fusion attempt was a queued measurement (or a window)
+    drains_per_s = (attempts_per_s + pushes_per_s) / (ATTEMPT_RING_LEN // 2)     # the drain bound counts both
+    ns = (IMU_HZ * parts["imu_check"] + pushes_per_s * parts["push_step"] + attempts_per_s * parts["kernel_capture"]
+          + drains_per_s * parts["drain_half_ring"])
+    return ns * 1e-3, 100.0 * ns / (1e9 / rtf_off)
 
 
 def run_bench_innovations(json_path: str | None, quick: bool = False, filters=("eskf",),
                           duration_s: float | None = None, n_pairs: int | None = None) -> int:
     """The bench (module docstring); ``duration_s`` / ``n_pairs`` override the run length and pair count
-    (default 30 s × 5, ``quick`` 10 s × 3)."""
+    (default 30 s × 8, ``quick`` 10 s × 4)."""
     from hil.scenario import load_scenario
     from tools.compile_notice import warm_kernels
 
-    d0, p0 = (10.0, 3) if quick else (30.0, 5)
+    d0, p0 = (10.0, 4) if quick else (30.0, 8)
     duration_s, n_pairs = duration_s or d0, n_pairs or p0
     sc = load_scenario("cruise")
+    parts = parts_ns()
     cases = []
     for name in filters:
         warm_kernels(name, "float64", quiet=True)
         _rtf(name, True, 2.0, sc)                 # first run: imports, plant and writer warm-up
         pairs, rows, rows_off = [], 0, 0
-        for _ in range(n_pairs):
-            on, rows = _rtf(name, True, duration_s, sc)
-            off, rows_off = _rtf(name, False, duration_s, sc)
+        for k in range(n_pairs):
+            first_on = k % 2 == 0                 # alternate the order: a trend in the host load cancels
+            a, ra = _rtf(name, first_on, duration_s, sc)
+            b, rb = _rtf(name, not first_on, duration_s, sc)
+            (on, rows), (off, rows_off) = ((a, ra), (b, rb)) if first_on else ((b, rb), (a, ra))
             pairs.append([on, off])
         ratio = statistics.median(a / b for a, b in pairs)
+        rtf_off = statistics.median(b for _, b in pairs)
+        us_per_s, pct = accounted(parts, rows / duration_s, rtf_off)
         c = {"filter": name, "duration_s": duration_s, "pairs": pairs, "ratio_median": ratio,
              "cost_pct": 100.0 * (1.0 - ratio), "rows": rows, "rows_off": rows_off,
-             "kernel_capture_ns": kernel_capture_ns()}
+             "attempts_per_s": rows / duration_s, "parts_ns": parts, "accounted_us_per_s": us_per_s,
+             "accounted_pct": pct}
         cases.append(c)
-        print(f"{name:6s} {duration_s:4.0f} s × {n_pairs} pairs: RTF(on)/RTF(off) median {ratio:.4f} "
-              f"(cost {c['cost_pct']:+.2f} %, bound {100 * (1 - BOUND_RATIO):.0f} %), {rows} rows, "
-              f"kernel capture {c['kernel_capture_ns']:.0f} ns/attempt; pairs "
-              + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in pairs), flush=True)
+        print(f"{name:6s} {duration_s:4.0f} s × {n_pairs} pairs: RTF(on)/RTF(off) median {ratio:.3f} "
+              f"(bound {BOUND_RATIO}); pairs " + ", ".join(f"{a:.1f}/{b:.1f}" for a, b in pairs), flush=True)
+        print(f"       accounted: {us_per_s:.1f} µs of log work per simulated second at {rows / duration_s:.0f} "
+              f"attempts/s = {pct:.3f} % of the loop (RTF {rtf_off:.1f}); parts (ns): "
+              + ", ".join(f"{k} {v:.0f}" for k, v in parts.items()), flush=True)
     if json_path:
         Path(json_path).write_text(json.dumps({"cases": cases}, indent=2) + "\n")
     return 0

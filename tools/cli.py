@@ -61,10 +61,11 @@ BENCH_TARGETS = {
              "--links hil), and print the real-time factor on wall and CPU time and each layer's share of the "
              "loop's host time (60 s runs; 10 s with --quick)."),
     "innovations": ("what the innovation log (innovations.csv) costs the real-time factor, log on vs off",
-                    "Run the cruise scenario with the ESKF, alternating the innovation log on and off in one "
-                    "process (30 s runs, 5 pairs; 10 s x 3 with --quick), and print the median ratio of the "
-                    "real-time factors on CPU time, RTF(on) / RTF(off) (bound: >= 0.95), and the kernels' "
-                    "per-attempt ring copy in ns (tools/bench_innovations.py)."),
+                    "Run the cruise scenario with the ESKF, the innovation log on and off in alternating order "
+                    "in one process (30 s runs, 8 pairs; 10 s x 4 with --quick), and print the median ratio of "
+                    "the real-time factors on CPU time, RTF(on) / RTF(off) (bound: >= 0.95), and the log's own "
+                    "work per simulated second from its parts timed alone, as a share of the loop "
+                    "(tools/bench_innovations.py)."),
     "campaign": ("campaign cost: five filters on a shared plant vs one ESKF run, 1 vs 2 workers",
                  "CPU seconds of five filters (eskf, eskf15, iekf, inekf, mekf) on one (scenario, seed) with the "
                  "plant run once, against one ESKF run and five full runs; wall time of a campaign on 1 and 2 "
