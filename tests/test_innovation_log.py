@@ -304,6 +304,7 @@ def test_bench_innovations_alternates_on_and_off(tmp_path):
     assert c["ratio_median"] == pytest.approx(float(np.median([a / b for a, b in c["pairs"]])))
     assert set(c["parts_ns"]) == {"imu_check", "push_step", "kernel_capture", "drain_half_ring"}
     assert all(v > 0 for v in c["parts_ns"].values()) and 0 < c["accounted_pct"] < 100
+    assert 0.5 < c["task_cpu_ratio"] < 2 and c["task_rows"] > 500     # 12 s of samples, ~110 attempts/s
 
 
 # ------------------------------------------------------------------------------------------- replay
