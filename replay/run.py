@@ -68,6 +68,7 @@ class ReplayResult:
     cpu_s: float
     log_s: float
     interrupted: bool = False        # ``stop`` ended it before the window's end (the rows cover what was replayed)
+    innovations: object = None       # firmware_sim.innovation_log.InnovationLog: every fusion attempt
 
 
 def declination_deg(params: dict) -> tuple[float, str]:
@@ -122,21 +123,17 @@ PROGRESS_US = 1_000_000
 
 
 def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool, stop, progress=None):
-    """Tick every 1 ms; a 10 ms row of the snapshot; each fused measurement's innovation and NIS.
+    """Tick every 1 ms; a 10 ms row of the snapshot; (the fusions are in the firmware's innovation log).
 
     ``stop()`` is asked before every tick: True ends the loop at that tick boundary. ``progress(done_s,
     total_s)`` (optional) is told the log seconds replayed before the first tick, then every
-    ``PROGRESS_US`` of log time and at the end. Returns the rows, the innovations, the time of the last
+    ``PROGRESS_US`` of log time and at the end. Returns the rows, the time of the last
     tick run (``t_first - TICK_US`` if none) and whether ``stop`` ended the loop."""
     n_rows = (t_last - t_first) // ROW_US + 2
     t_rows = np.zeros(n_rows, np.int64)
     rows = np.full((n_rows, len(fw.snapshot())), np.nan)
-    est, flt = fw.est, fw.filter
-    kinds = [(i, k) for i, k in enumerate(("gnss_pos", "gnss_vel", "baro", "mag", "heading", "gravity"))]
-    seen = [0] * len(kinds)
-    innov = {k: [] for _, k in kinds}
     tick, snapshot = fw.tick, fw.snapshot
-    n_fus, i = est.fusions, 0
+    i = 0
     total_s = (t_last - t_first) * 1e-6
     next_report = t_first if progress is not None else t_last + 1     # never, without a hook
     t_done = t_first - TICK_US
@@ -153,15 +150,6 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool, stop, progress=No
         t_done = t
         if pace:
             fw.pace(t)
-        if est.fusions != n_fus:
-            n_fus = est.fusions
-            status = flt.status           # read here: a filter may replace its status array (UKF-M)
-            for j, kind in kinds:
-                rec = status[j]
-                n = int(rec["n_fused"])
-                if n != seen[j]:
-                    seen[j] = n
-                    innov[kind].append((np.array(rec["innov"][:int(rec["dim"])], float), float(rec["nis"])))
         if t % ROW_US == 0:
             t_rows[i] = t
             if fw.initialised:
@@ -169,7 +157,7 @@ def _loop(fw: Firmware, t_first: int, t_last: int, pace: bool, stop, progress=No
             i += 1
     if progress is not None and not stopped:
         progress(total_s, total_s)
-    return t_rows[:i], rows[:i], innov, t_done, stopped
+    return t_rows[:i], rows[:i], t_done, stopped
 
 
 def _ned_about(home, ref_geo: np.ndarray, p_ned: np.ndarray, undulation_m: float) -> np.ndarray:
@@ -235,10 +223,11 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     fw = Firmware(firmware_config(log, mapped, opts, home, m_ned), imu_rx, sensor_rx)
     t_first = (t_from // TICK_US + 1) * TICK_US
     c0 = time.process_time()
-    t_rows, rows, innov, t_done, interrupted = _loop(fw, t_first, t_to + TICK_US, opts.realtime,
-                                                     opts.stop or (lambda: False), opts.progress)
+    t_rows, rows, t_done, interrupted = _loop(fw, t_first, t_to + TICK_US, opts.realtime,
+                                               opts.stop or (lambda: False), opts.progress)
     cpu_s = time.process_time() - c0
     fw.close()
+    innov = fw.est.innovations.fused_by_kind()
     fw_rep = fw.report()
     est = {"q": rows[:, SNAP["q"]], "v": rows[:, SNAP["v"]], "p": rows[:, SNAP["p"]],
            "sig_e": rows[:, SNAP["sig_e"]], "sig_p": rows[:, SNAP["sig_p"]]}
@@ -277,4 +266,4 @@ def replay(log: LogData, opts: ReplayOptions) -> ReplayResult:
     cmp["interrupted"] = interrupted
     cmp["sim_time_reached_s"] = round((t_done - t_imu0) * 1e-6, 6)
     cmp["sim_time_requested_s"] = round((t_to - t_imu0) * 1e-6, 6)
-    return ReplayResult(t_rows, est, ref, ekf2, cmp, fw_rep, cpu_s, log_s, interrupted)
+    return ReplayResult(t_rows, est, ref, ekf2, cmp, fw_rep, cpu_s, log_s, interrupted, fw.est.innovations)

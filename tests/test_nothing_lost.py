@@ -28,9 +28,9 @@ import pytest
 from tests.conftest import ROOT, SHARED_DATA
 
 RUN_FILES = {"report.json", "estimate.csv", "truth.csv", "telemetry.tlog", "params.txt",
-             "nees.csv", "timing.json", "report.html"}
+             "nees.csv", "timing.json", "report.html", "innovations.csv"}
 REPLAY_FILES = {"compare.json", "estimate.csv", "reference.csv", "attitude.png", "telemetry.tlog", "params.txt",
-                "report.html"}
+                "report.html", "innovations.csv"}
 REPLAY_LOG = SHARED_DATA / "ulog" / "pyulog_sample_auavx21_2016.ulg"      # 69 s of log
 
 
