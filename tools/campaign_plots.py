@@ -9,6 +9,7 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +25,15 @@ def _plt():
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _save_png(fig, path) -> None:
+    """The figure as PNG into ``path``: a file (written atomically) or a binary buffer (report.html's)."""
+    if isinstance(path, io.IOBase):     # an in-memory buffer from tools/html_figures_campaign.py
+        fig.savefig(path, format="png", dpi=90)
+        return
+    with atomic_write(path, "wb") as f:
+        fig.savefig(f, format="png", dpi=90)
 
 
 def _label(g: tuple) -> str:
@@ -66,8 +76,7 @@ def _anees_figure(scenario: str, groups: dict, store, path: Path) -> bool:
         axes[-1].set_xlabel("horizon time (s)")
         fig.suptitle(f"{scenario}: ANEES against time, 95 % χ² band for the run count")
         fig.tight_layout()
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=90)
+        _save_png(fig, path)
     plt.close(fig)
     return drawn
 
@@ -100,8 +109,7 @@ def _envelope_figure(scenario: str, groups: dict, store, path: Path) -> bool:
             ax.set_xlabel("time (s)")
         fig.suptitle(f"{scenario}: error RMS across runs (solid) and the filter's mean ±3σ (dashed)")
         fig.tight_layout()
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=90)
+        _save_png(fig, path)
     plt.close(fig)
     return drawn
 
@@ -123,8 +131,7 @@ def _box_figure(scenarios: list[str], rows: list[dict], path: Path) -> bool:
             axes[i][j].set_title(f"{sc}: {m} RMSE ({'m' if m == 'horizontal' else '°'})", fontsize=9)
     if drawn:
         fig.tight_layout()
-        with atomic_write(path, "wb") as f:
-            fig.savefig(f, format="png", dpi=90)
+        _save_png(fig, path)
     plt.close(fig)
     return drawn
 
