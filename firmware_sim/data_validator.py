@@ -29,8 +29,14 @@ equal values in the same spirit; this is our own formulation):
   since the newest one (a sensor that stopped), checked by ``timed_out``.
 
 Times are integer µs (sample times, as stamped by the drivers). Values are compared as float64
-bytes, so a repeat means the same bits. A non-finite sample is never a repeat: it goes on to the
-filter, which rejects and counts it (a NaN burst is a numeric fault, not a stuck sensor).
+bytes, so a repeat means the same bits. A non-finite sample (NaN or ±Inf in any value) is not a
+measurement: it is rejected and counted (``n_nonfinite``; a numeric fault in ``health``, not a stuck
+sensor) and leaves no other trace: it neither refreshes the timeout, nor clears a stale flag, nor
+becomes the value the next sample is compared with. So a burst of them leaves the filter and this
+check exactly as if those samples had never arrived (tests/test_fault_table.py). A sample with a value
+beyond ``max_abs`` (a magnitude no such sensor reports) is treated the same and counted apart
+(``n_out_of_range``): an Inf magnetometer reading travels on DroneCAN as the float16 saturation,
+65504 G, since libuavcan's float16 cast saturates.
 """
 
 from __future__ import annotations
@@ -41,17 +47,20 @@ STALE_AFTER_US = 500_000      # a value unchanged this long (sample time) is sta
 MIN_REPEATS = 3               # ... and repeated at least this many times (slow sensors)
 TIMEOUT_US = 1_000_000        # no sample for this long: timed out
 MAX_EVENTS = 64               # stale/fresh transitions kept for the report
+# beyond the full scale of every magnetometer (LIS3MDL ±16 G, IST8310 ±16 G, RM3100 ±8 G, HMC5883L ±8 G)
+MAG_MAX_ABS_GAUSS = 20.0
 
 
 class DataValidator:
     """Stale and timeout check of one sensor's samples (see the module docstring)."""
 
     __slots__ = ("name", "stale_after_us", "min_repeats", "timeout_us", "fuse_repeats", "stale", "repeats",
-                 "n_samples", "n_repeats", "n_withheld", "n_stale", "n_timeouts", "events", "_key", "_t_value_us",
+                 "n_samples", "n_nonfinite", "n_out_of_range", "max_abs", "n_repeats", "n_withheld", "n_stale",
+                 "n_timeouts", "events", "_key", "_t_value_us",
                  "_t_last_us", "_timed_out")
 
     def __init__(self, name: str, stale_after_us: int = STALE_AFTER_US, min_repeats: int = MIN_REPEATS,
-                 timeout_us: int = TIMEOUT_US, fuse_repeats: bool = False):
+                 timeout_us: int = TIMEOUT_US, fuse_repeats: bool = False, max_abs: float = float("inf")):
         if stale_after_us < 0 or min_repeats < 1 or timeout_us <= 0:
             raise ValueError(f"{name}: stale_after_us ≥ 0, min_repeats ≥ 1 and timeout_us > 0 expected")
         self.name = name
@@ -62,6 +71,9 @@ class DataValidator:
         self.stale = False
         self.repeats = 0               # consecutive repeats of the current value
         self.n_samples = 0
+        self.n_nonfinite = 0           # samples with a NaN or ±Inf value: rejected, no other trace
+        self.n_out_of_range = 0        # samples with a finite value beyond max_abs: the same
+        self.max_abs = float(max_abs)
         self.n_repeats = 0             # samples bit-identical to the previous one
         self.n_withheld = 0            # ... of which not fused
         self.n_stale = 0               # times the sensor became stale
@@ -73,12 +85,22 @@ class DataValidator:
         self._timed_out = False
 
     def put(self, t_us: int, *values) -> bool:
-        """Check one sample (scalars and/or arrays); True: fuse it, False: a repeat, do not."""
+        """Check one sample (scalars and/or arrays); True: fuse it, False: a repeat or non-finite, do not."""
         arrays = [np.asarray(v, np.float64) for v in values]
-        key = b"".join(a.tobytes() for a in arrays)
+        if not all(np.isfinite(a).all() for a in arrays):
+            self.n_nonfinite += 1
+            return False
+        if self.max_abs != np.inf and any((np.abs(a) > self.max_abs).any() for a in arrays):
+            self.n_out_of_range += 1
+            return False
+        return self.put_key(t_us, b"".join(a.tobytes() for a in arrays))
+
+    def put_key(self, t_us: int, key: bytes) -> bool:
+        """``put`` for a sample already known finite, given as the bytes of its values (the IMU's path:
+        the filter has checked it, and this runs at 1 kHz)."""
         self.n_samples += 1
         self._t_last_us = t_us
-        if key == self._key and all(np.isfinite(a).all() for a in arrays):
+        if key == self._key:
             self.repeats += 1
             self.n_repeats += 1
             if (not self.stale and self.repeats >= self.min_repeats
@@ -111,13 +133,20 @@ class DataValidator:
             self.events.append((int(t_us), stale))
 
     def report(self) -> dict:
-        return {"samples": self.n_samples, "repeats": self.n_repeats, "not_fused": self.n_withheld,
+        return {"samples": self.n_samples, "nonfinite": self.n_nonfinite,
+                "out_of_range": self.n_out_of_range, "repeats": self.n_repeats, "not_fused": self.n_withheld,
                 "stale_events": self.n_stale,
                 "timeouts": self.n_timeouts, "stale": self.stale,
                 "transitions": [{"t_us": t, "stale": s} for t, s in self.events]}
 
 
 def sensor_validators() -> dict[str, DataValidator]:
-    """One validator per aiding sensor the estimator task checks: mag, baro, gnss."""
-    return {"mag": DataValidator("mag"), "baro": DataValidator("baro", fuse_repeats=True),
-            "gnss": DataValidator("gnss")}
+    """One validator per sensor the estimator task checks: imu, mag, baro, gnss.
+
+    The IMU's (gyro and accelerometer: six noisy values at 1 kHz, a bit-identical repeat of all six
+    has no legitimate cause) only flags: the estimator task still propagates with a stale IMU's
+    samples, since the IMU is the filter's only process input and a single-IMU system has nothing to
+    switch to; the flag (stale within 0.5 s, 500 samples) is for the operator and the failsafe.
+    """
+    return {"imu": DataValidator("imu", fuse_repeats=True), "mag": DataValidator("mag", max_abs=MAG_MAX_ABS_GAUSS),
+            "baro": DataValidator("baro", fuse_repeats=True), "gnss": DataValidator("gnss")}

@@ -16,6 +16,7 @@ a flight controller's drivers do:
 from __future__ import annotations
 
 import dataclasses
+import math
 import operator
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -32,7 +33,10 @@ EXP_INV = 0.19026323   # R·L/g0 for dry air (ISO 2533)
 
 
 def altitude_from_pressure(p_pa: float) -> float:
-    """ISA troposphere: h = T0/L · (1 − (p/p0)^(R L / g0))."""
+    """ISA troposphere: h = T0/L · (1 − (p/p0)^(R L / g0)); NaN for a pressure that is not > 0 (a faulty
+    sensor's negative reading would otherwise give a complex number, and crash the estimator's input check)."""
+    if not p_pa > 0.0:
+        return math.nan
     return T0_K / LAPSE_KPM * (1.0 - (p_pa / P0_PA) ** EXP_INV)
 
 
@@ -125,6 +129,7 @@ class SensorDriver(Driver):
         self.now = now if now is not None else (lambda: 0.0)
         self.fix_time = fix_time
         self.n_unknown = 0             # messages of a type this driver does not handle (dropped)
+        self.n_no_fix = 0              # GNSS fixes without a 3-D lock (no fix, or a position no wire can carry)
         self._handlers = {MagSample: self._mag, BaroSample: self._baro, GnssFix: self._gnss}
 
     def service(self, t_us: int) -> None:
@@ -163,3 +168,5 @@ class SensorDriver(Driver):
         g = gnss_to_ned(m, self.origin)
         if g is not None:
             self.on_gnss(g)
+        else:
+            self.n_no_fix += 1

@@ -84,6 +84,7 @@ class EstimatorTask:
         self.fusions = 0                      # running count of fusions attempted (any kind)
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
         self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
+        self._imu_check = self.sensors["imu"].put_key
         self.numeric = {"checks": 0, "nonfinite_checks": 0, "min_eig_P": float("inf"), "max_q_norm_err": 0.0}
         self._filter_imu = f.imu
         self._aligned = False
@@ -122,6 +123,11 @@ class EstimatorTask:
             self.n_imu_rejected += 1          # non-finite, out of range or out of order
             return
         self.fusions += r                     # fusions this sample caused (for latency probes)
+        # stuck-IMU check (flag only: the sample propagates either way, see data_validator.sensor_validators)
+        g, a = s.gyro_b_rps, s.accel_b_mps2
+        if type(g) is not np.ndarray or type(a) is not np.ndarray:
+            g, a = np.asarray(g, float), np.asarray(a, float)
+        self._imu_check(s.t_us, g.tobytes() + a.tobytes())
         if self.input_log is not None:         # before alignment too: the horizon starts in the past
             self.input_log.on_imu(s.t_us, s.gyro_b_rps, s.accel_b_mps2)
         self.t_imu_us = s.t_us

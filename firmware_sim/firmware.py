@@ -317,7 +317,8 @@ class Firmware:
         f, sched, probe, mav, tele, gcs = self.filter, self.sched, self.probe, self.mav, self.tele, self.gcs
         return {
             "timing_us": sched.timing_report(),
-            "counters": {**f.counters(), "imu_rejected_by_task": self.est.n_imu_rejected},
+            "counters": {**f.counters(), "imu_rejected_by_task": self.est.n_imu_rejected,
+                         "gnss_no_fix_by_driver": self.sensor_drv.n_no_fix},
             "fusion": self.fusion_report(),
             "telemetry": {**mav.stats, "signing": mav.signing, "inbound": dict(gcs.inp.stats),
                           "gcs": gcs.report(), "streams_sent": dict(tele.sent), "rates_hz": tele.rates_hz(),

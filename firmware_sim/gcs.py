@@ -261,7 +261,9 @@ class Gcs:
                     self.statustext(t_us, mavlink2.MAV_SEVERITY_ERROR, f"EKF: numeric fault {name}")
             for kind, bit in SENSOR_STALE.items():
                 if rose & bit:
-                    self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"{kind}: stale (stuck value), not fused")
+                    # the IMU is flagged only: it is the filter's one process input (data_validator.py)
+                    what = "still propagated" if kind == "imu" else "not fused"
+                    self.statustext(t_us, mavlink2.MAV_SEVERITY_WARNING, f"{kind}: stale (stuck value), {what}")
                 elif fell & bit:
                     self.statustext(t_us, mavlink2.MAV_SEVERITY_INFO, f"{kind}: fresh again, fused")
             for kind, bit in SENSOR_TIMEOUT.items():

@@ -35,8 +35,8 @@ NUMERIC_Q_NORM = 1 << 18              # |‖q‖ − 1| too large
 NUMERIC_FLAGS = {"nonfinite_input": NUMERIC_NONFINITE_INPUT, "cov_not_pd": NUMERIC_COV_NOT_PD,
                  "quat_norm": NUMERIC_Q_NORM}
 # sensor-input bits (firmware_sim/data_validator.py): a stuck (stale) sensor is not fused; a timed-out one is silent
-SENSOR_STALE = {"mag": 1 << 24, "baro": 1 << 25, "gnss": 1 << 26}
-SENSOR_TIMEOUT = {"mag": 1 << 27, "baro": 1 << 28, "gnss": 1 << 29}
+SENSOR_STALE = {"mag": 1 << 24, "baro": 1 << 25, "gnss": 1 << 26, "imu": 1 << 30}
+SENSOR_TIMEOUT = {"mag": 1 << 27, "baro": 1 << 28, "gnss": 1 << 29, "imu": 1 << 31}
 SENSOR_FLAGS = {**{f"{k}_stale": b for k, b in SENSOR_STALE.items()},
                 **{f"{k}_timeout": b for k, b in SENSOR_TIMEOUT.items()}}
 # aiding-control bits (estimator/eskf/aid_control.py, EKF2's control_status mag_hdg / mag_fault)
@@ -103,7 +103,8 @@ class Health:
                     self.counters["gnss_glitches"] += rej - self._gnss_rejected_seen
                     self._gnss_rejected_seen = rej
             bits |= self._aid_events(t_us, f.counters())
-        nonfinite = int(np.sum(f.status["n_nonfinite"])) + est.n_imu_rejected
+        nonfinite = (int(np.sum(f.status["n_nonfinite"])) + est.n_imu_rejected
+                     + sum(v.n_nonfinite + v.n_out_of_range for v in est.sensors.values()))
         if nonfinite > self._nonfinite_seen:
             bits |= NUMERIC_NONFINITE_INPUT
             self.counters["numeric_faults"] += nonfinite - self._nonfinite_seen

@@ -126,7 +126,8 @@ _NUMERIC_BITS = sum(NUMERIC_FLAGS.values())
 # SYS_STATUS health bit of each validated sensor, cleared while it is stale or timed out (data_validator.py)
 _SENSOR_HEALTH_BIT = {"mag": mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG,
                       "baro": mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
-                      "gnss": mavlink2.MAV_SYS_STATUS_SENSOR_GPS}
+                      "gnss": mavlink2.MAV_SYS_STATUS_SENSOR_GPS,
+                      "imu": mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL}
 
 
 def euler_zyx(q) -> tuple[float, float, float]:
@@ -196,6 +197,11 @@ def _i32(x: float) -> int:
 def _cm_u16(x_m: float) -> int:
     """A length in cm for a uint16 field (UINT16_MAX when unknown, UINT16_MAX - 1 at most)."""
     return int(min(_U16 - 1, round(x_m * 100.0))) if math.isfinite(x_m) and x_m >= 0 else _U16
+
+
+def _mm_u32(x: float) -> int:
+    """A length (m) or speed (m/s) in mm (mm/s) for a uint32 accuracy field (0 = unknown when not finite)."""
+    return int(min(2**32 - 1, round(x * 1000.0))) if math.isfinite(x) and x >= 0 else 0
 
 
 def _cdeg(yaw_rad: float) -> int:
@@ -465,10 +471,9 @@ class TelemetryTask:
         msg = mavlink2.MAVLink_gps_raw_int_message(
             int(fix.t_us), int(fix.fix_type), _i32(fix.lat_deg * 1e7), _i32(fix.lon_deg * 1e7),
             _i32(fix.alt_m * 1000.0), _cm_u16(fix.h_acc_m), _cm_u16(fix.v_acc_m),
-            min(_U16 - 1, int(round(speed * 100.0))), cog,
+            _cm_u16(speed), cog,
             min(254, int(fix.num_sats)), _i32(fix.alt_m * 1000.0),
-            int(min(2**32 - 1, round(fix.h_acc_m * 1000.0))), int(min(2**32 - 1, round(fix.v_acc_m * 1000.0))),
-            int(min(2**32 - 1, round(fix.s_acc_mps * 1000.0))), 0, 0)
+            _mm_u32(fix.h_acc_m), _mm_u32(fix.v_acc_m), _mm_u32(fix.s_acc_mps), 0, 0)
         self.mav.send(t_us, msg)
         return True
 

@@ -18,7 +18,8 @@ frozen         any       values repeat the last value emitted before the window,
                          rate with fresh sample times (a stuck sensor: a hung chip whose driver
                          re-reads unchanged registers, or a DroneCAN node re-publishing its
                          last reading; MagneticFieldStrength2 carries no timestamp)
-nan_burst      any       values are NaN (imu: ``channel`` = "gyro" | "accel" | "both")
+nan_burst      any       values are NaN, or ``value`` = "inf" | "-inf" (imu: ``channel`` = "gyro" |
+                         "accel" | "both")
 spike          any       a value is added (imu: ``gyro_dps`` and/or ``accel_mps2``; mag:
                          ``field_gauss``; baro: ``height_m``; gnss: ``pos_ned_m`` and/or
                          ``vel_ned_mps``); ``probability`` (0, 1] picks the affected samples
@@ -71,7 +72,8 @@ VALUE_KEYS = {
 _KINDS: dict[str, tuple[tuple[str, ...], dict]] = {
     "dropout": (SENSORS, {}),
     "frozen": (SENSORS, {}),
-    "nan_burst": (SENSORS, {"channel": ("enum", ("gyro", "accel", "both"), "both")}),
+    "nan_burst": (SENSORS, {"channel": ("enum", ("gyro", "accel", "both"), "both"),
+                            "value": ("enum", ("nan", "inf", "-inf"), "nan")}),
     "spike": (SENSORS, {"probability": ("float", 0.0, 1.0, True, False, 1.0)}),
     "bias_step": (SENSORS, {}),
     "gnss_outage": (("gnss",), {"fix_type": ("int", 0, 2, 0), "num_sats": ("int", 0, 4, 0)}),
@@ -327,9 +329,10 @@ def apply_post(faults: list[Fault], t_us: np.ndarray, values: dict, last: dict |
                 v[m] = ref
         elif f.kind == "nan_burst":
             ch = f.params["channel"]
+            bad = float(f.params["value"])
             for name, v in values.items():
                 if ch == "both" or name == ch:
-                    v[m] = np.nan
+                    v[m] = bad
         elif f.kind == "gnss_outage":
             first = int(np.argmax(m))
             for name in ("lat", "lon", "alt"):

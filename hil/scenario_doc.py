@@ -207,7 +207,7 @@ def documented_scenario_paths() -> list[str]:
 FAULT_KIND_NOTES = {
     "dropout": "the sensor emits nothing in the window",
     "frozen": "values repeat the last value emitted before the window (a stuck sensor)",
-    "nan_burst": "values are NaN",
+    "nan_burst": "values are NaN, +Inf or -Inf (`value`)",
     "spike": "a value is added to the samples picked with `probability` (from the fault's own random stream)",
     "bias_step": "a value is added to every sample in the window",
     "gnss_outage": "no fix: position held at the last fix, velocity zero, accuracies 9999, fix type and satellite "
@@ -225,6 +225,7 @@ _FAULT_KEY_NOTES = {
     "t_start_s": ("s", "start of the window: a sample at t is affected when t_start_s <= t < t_end_s"),
     "t_end_s": ("s", "end of the window (exclusive), > t_start_s"),
     "channel": ("", "which IMU channel turns NaN; on mag, baro and gnss only both (the default) is accepted"),
+    "value": ("", "the non-finite value written: NaN (the default), +Inf or -Inf"),
     "probability": ("probability", "share of the window's samples that get the spike"),
     "fix_type": ("", "GNSS fix type reported in the window (0 no fix, 1 dead reckoning, 2 2-D)"),
     "num_sats": ("", "satellite count reported in the window"),

@@ -83,10 +83,28 @@ def test_values_are_compared_bit_for_bit():
     v = DataValidator("mag")
     assert v.put(0, np.array([0.1, 0.2, 0.3]))
     assert v.put(20_000, np.array([0.1, 0.2, np.nextafter(0.3, 1.0)]))   # one ulp: a new value
-    assert v.put(40_000, np.array([0.1, 0.2, math.nan]))
-    assert v.put(60_000, np.array([0.1, 0.2, math.nan]))                # non-finite: for the filter to reject
-    assert v.put(80_000, np.array([0.1, 0.2, 0.3]))                     # after a NaN: new
-    assert v.n_repeats == 0
+    assert not v.put(40_000, np.array([0.1, 0.2, math.nan]))            # non-finite: rejected, not a repeat
+    assert not v.put(60_000, np.array([0.1, 0.2, math.nan]))
+    assert v.put(80_000, np.array([0.1, 0.2, 0.3]))                     # new against the last finite value
+    assert v.n_repeats == 0 and v.n_nonfinite == 2 and v.n_samples == 3
+
+
+def test_a_nonfinite_or_out_of_range_sample_leaves_no_trace():
+    """Issue 17 (NaN/Inf bursts): a rejected sample must leave the check as if it never arrived: it
+    refreshes no timeout, clears no stale flag, and is not the value the next sample is compared with."""
+    v = DataValidator("mag", max_abs=20.0)
+    x = np.array([0.1, 0.2, 0.3])
+    for k in range(30):                                   # stuck for 0.58 s at 50 Hz: stale
+        v.put(k * 20_000, x)
+    assert v.stale and v.n_stale == 1
+    for k, bad in enumerate((math.nan, math.inf, -math.inf, 65504.0, -25.0)):
+        assert not v.put(600_000 + k * 20_000, np.array([0.1, bad, 0.3]))
+    assert v.stale and v.n_nonfinite == 3 and v.n_out_of_range == 2
+    assert not v.put(700_000, x)                          # still the same stuck value: a repeat
+    assert v.n_samples == 31 and v.n_repeats == 30
+    assert not v.put(1_500_000, np.array([math.nan] * 3))     # refreshes no timeout
+    assert v.timed_out(1_700_001) and not DataValidator("mag").put(0, np.array([math.inf, 0.0, 0.0]))
+    assert v.report()["nonfinite"] == 4 and v.report()["out_of_range"] == 2
 
 
 def test_timeout_after_silence_is_flagged_and_counted_once():
@@ -105,6 +123,8 @@ def test_bad_configuration_is_refused():
         DataValidator("mag", min_repeats=0)
 
 
-def test_one_validator_per_aiding_sensor():
+def test_one_validator_per_sensor():
     vs = sensor_validators()
-    assert sorted(vs) == ["baro", "gnss", "mag"] and all(v.name == k for k, v in vs.items())
+    assert sorted(vs) == ["baro", "gnss", "imu", "mag"] and all(v.name == k for k, v in vs.items())
+    assert vs["imu"].fuse_repeats and vs["baro"].fuse_repeats and not vs["mag"].fuse_repeats
+    assert vs["mag"].max_abs == 20.0 and vs["imu"].max_abs == vs["gnss"].max_abs == float("inf")

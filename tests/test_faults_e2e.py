@@ -44,7 +44,8 @@ def test_spike_nan_faults_are_gated_rejected_and_counted(tmp_path):
     fus = rep["fusion"]
     assert fus["gnss_pos"]["rejected"] == 5            # the 5 spiked fixes at 5 Hz, χ²-gated
     assert fus["gnss_vel"]["rejected"] == 0
-    assert fus["mag"]["nonfinite"] == 10               # 0.2 s of NaN at 50 Hz
+    # 0.2 s of NaN at 50 Hz: rejected by the input check, before the filter (firmware_sim/data_validator.py)
+    assert rep["health"]["sensors"]["mag"]["nonfinite"] == 10 and fus["mag"]["nonfinite"] == 0
     assert rep["counters"]["imu_rejected_by_task"] == 100   # 0.1 s of NaN IMU at 1 kHz
     assert rep["attitude_rmse_deg"]["roll"] < 1.0 and rep["position_rmse_m"]["horizontal"] < 5.0
     assert rep["numeric"]["nonfinite_checks"] == 0
