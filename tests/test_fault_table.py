@@ -104,3 +104,78 @@ def test_nonfinite_bursts_are_rejected_and_counted(nonfinite_runs):
         assert a == b, s
     assert rep["numeric"]["nonfinite_checks"] == 0
     assert any("nonfinite_input" in t["flags"] for t in rep["health"]["transitions"])
+
+
+# --------------------------------------------------------------------------------------------------
+# Row: GNSS glitch (a 50 m jump) → rejected by the gate; no reset storm
+# --------------------------------------------------------------------------------------------------
+# 2 s of fixes displaced 50 m horizontally (30 m north, 40 m east): shorter than the GNSS reset timeout
+# (gnss_reset_timeout_s = 5 s, estimator/eskf/aid_control.py), so every glitched fix must be gated and none
+# may reset the position
+GLITCH = (10.0, 12.0)
+GLITCH_MAX_ERR_M = 5.0       # a tenth of the jump (the clean cruise's horizontal error stays under 2.5 m)
+
+
+@pytest.fixture(scope="module")
+def glitch_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("glitch")
+    return _run(tmp, "gnss_glitch", _fault("spike", "gnss", *GLITCH, pos_ned_m=[30.0, 40.0, 0.0]), 20.0)
+
+
+def _horizontal_error_m(out: Path):
+    est, tru = _csv(out / "estimate.csv"), _csv(out / "truth.csv")
+    assert np.array_equal(est["t_us"], tru["t_us"])
+    e = np.hypot(est["pn_m"] - tru["pn_m"], est["pe_m"] - tru["pe_m"])
+    return est["t_us"], e, est
+
+
+def test_gnss_glitch_is_gated_without_a_reset(glitch_run):
+    out, rep = glitch_run
+    n_glitched = round((GLITCH[1] - GLITCH[0]) * 5)                  # 5 Hz fixes
+    assert rep["fusion"]["gnss_pos"]["rejected"] == n_glitched == 10
+    assert rep["health"]["counters"]["gnss_glitches"] == n_glitched
+    assert rep["health"]["counters"]["gnss_pos_resets"] == 0 and rep["counters"]["n_pos_reset"] == 0
+    assert rep["health"]["counters"]["gnss_vel_resets"] == 0
+    glitch_flag = [t["t_us"] for t in rep["health"]["transitions"] if "gps_glitch" in t["flags"]]
+    assert glitch_flag and GLITCH[0] * 1e6 <= glitch_flag[0] <= GLITCH[0] * 1e6 + 500_000
+    assert "gps_glitch" not in rep["health"]["flags"]                # cleared after the glitch
+    t, e, _ = _horizontal_error_m(out)
+    w = t >= 5_000_000
+    # the filter coasted on the IMU and the GNSS velocity: it never followed the 50 m jump
+    assert np.max(e[w]) < GLITCH_MAX_ERR_M
+
+
+# --------------------------------------------------------------------------------------------------
+# Row: frozen (stuck) sensor, each kind → detected as stale within 1 s; health flag
+# --------------------------------------------------------------------------------------------------
+FROZEN = {"imu": (5.0, 7.0), "mag": (8.0, 10.0), "baro": (11.0, 13.0), "gnss": (14.0, 16.0)}
+
+
+@pytest.fixture(scope="module")
+def frozen_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("frozen")
+    return _run(tmp, "frozen_each", "".join(_fault("frozen", s, *w) for s, w in FROZEN.items()), 18.0)
+
+
+@pytest.mark.parametrize("sensor", list(FROZEN))
+def test_frozen_sensor_is_stale_within_1s_flagged_and_cleared(frozen_run, sensor):
+    """The input check (firmware_sim/data_validator.py) flags a value repeated bit for bit for 0.5 s (and
+    at least 3 times); the health monitor (10 Hz) raises ``<sensor>_stale`` and lowers it on the first
+    fresh sample. The IMU is flagged only (still propagated: the filter's one process input)."""
+    _, rep = frozen_run
+    t0, t1 = (round(x * 1e6) for x in FROZEN[sensor])
+    v = rep["health"]["sensors"][sensor]
+    assert [e["stale"] for e in v["transitions"]] == [True, False] and v["stale_events"] == 1
+    t_stale, t_fresh = (e["t_us"] for e in v["transitions"])
+    assert t0 < t_stale <= t0 + 1_000_000                              # detected within 1 s
+    assert t1 <= t_fresh <= t1 + 300_000                                # fresh again with the first live sample
+    flag = f"{sensor}_stale"
+    on = [t["t_us"] for t in rep["health"]["transitions"] if flag in t["flags"]]
+    assert on and t0 < on[0] <= t0 + 1_000_000 and on[-1] < t1 + 400_000
+    assert flag not in rep["health"]["flags"]
+    others = [s for s in FROZEN if s != sensor]
+    for s in others:                                                     # each flag only in its own window
+        ws, we = (round(x * 1e6) for x in FROZEN[s])
+        assert not any(ws + 400_000 < t["t_us"] < we and flag in t["flags"] for t in rep["health"]["transitions"])
+    texts = [e["text"] for e in rep["telemetry"]["gcs"]["statustext"] if e["text"].startswith(f"{sensor}:")]
+    assert len(texts) == 2 and "stale" in texts[0] and "fresh" in texts[1]
