@@ -179,3 +179,43 @@ def test_frozen_sensor_is_stale_within_1s_flagged_and_cleared(frozen_run, sensor
         assert not any(ws + 400_000 < t["t_us"] < we and flag in t["flags"] for t in rep["health"]["transitions"])
     texts = [e["text"] for e in rep["telemetry"]["gcs"]["statustext"] if e["text"].startswith(f"{sensor}:")]
     assert len(texts) == 2 and "stale" in texts[0] and "fresh" in texts[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# Row: GNSS outage of 30 s in a turn → error within the filter's own 3σ; back under 2× pre-outage RMS
+# within 5 s of the return; at most one position reset
+# --------------------------------------------------------------------------------------------------
+# the turns scenario turns from heading 120° to 330° (30° bank) from t = 25 s: the outage covers that turn
+OUTAGE = (25.0, 55.0)
+OUTAGE_END_S = 65.0
+
+
+@pytest.fixture(scope="module")
+def outage_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("outage")
+    return _run(tmp, "outage_in_turn", _fault("gnss_outage", "gnss", *OUTAGE), OUTAGE_END_S, base="turns")
+
+
+def test_gnss_outage_of_30s_in_a_turn(outage_run):
+    out, rep = outage_run
+    t_us, e, est = _horizontal_error_m(out)
+    tru = _csv(out / "truth.csv")
+    t = t_us / 1e6
+    o0, o1 = OUTAGE
+    pre, dark, post = (t >= 10.0) & (t < o0), (t >= o0) & (t < o1), t >= o1
+    # it is a turn: more than 90° of heading change at more than 25° of bank while the fix is out
+    yaw = np.unwrap(np.radians(tru["yaw_deg"][dark]))
+    assert np.degrees(np.ptp(yaw)) > 90.0 and np.max(np.abs(tru["roll_deg"][dark])) > 25.0
+    # within the filter's own 3σ, per axis and horizontally, at every row of the outage
+    en, ee = est["pn_m"] - tru["pn_m"], est["pe_m"] - tru["pe_m"]
+    sn, se = est["sigma_pn_m"], est["sigma_pe_m"]
+    assert np.all(np.abs(en[dark]) <= 3.0 * sn[dark]) and np.all(np.abs(ee[dark]) <= 3.0 * se[dark])
+    assert np.all(e[dark] <= 3.0 * np.hypot(sn[dark], se[dark]))
+    assert np.hypot(sn, se)[dark][-1] > 1.5 * np.hypot(sn, se)[pre][-1]       # and it knows it is unaided
+    # after the return: under 2× the pre-outage RMS within 5 s, and it stays there
+    rms_pre = float(np.sqrt(np.mean(e[pre] ** 2)))
+    above = post & (e >= 2.0 * rms_pre)
+    t_back = float(t[above].max()) - o1 if above.any() else 0.0
+    assert t_back <= 5.0
+    assert rep["counters"]["n_pos_reset"] <= 1 and rep["health"]["counters"]["gnss_pos_resets"] <= 1
+    assert rep["numeric"]["nonfinite_checks"] == 0 and not np.isnan(e[t >= 5.0]).any()
