@@ -32,6 +32,10 @@ from estimator.ukfm.filter import UkfmFilter
 
 from .data_validator import sensor_validators
 
+# a mag/baro/GNSS sample may be stamped after the newest IMU sample by the IMU link's latency (a few ms at
+# most); one stamped 100 ms or more ahead of it carries a wrong timestamp
+FUTURE_TOL_US = 100_000
+
 FILTERS = {
     "eskf": "22-state ESKF: core 15 + magnetometer hard iron + baro bias + GNSS Gauss-Markov bias",
     "eskf15": "plain 15-state ESKF (attitude, velocity, position, gyro and accel bias)",
@@ -81,6 +85,7 @@ class EstimatorTask:
         self.t_imu_us = -1
         self._gyro_last = np.zeros(3)
         self.n_imu_rejected = 0
+        self.n_meas_future = {"mag": 0, "baro": 0, "gnss": 0}   # samples stamped ahead of the IMU clock
         self.fusions = 0                      # running count of fusions attempted (any kind)
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
         self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
@@ -156,7 +161,18 @@ class EstimatorTask:
             return np.asarray(self._gyro_last, float) - self.filter.gyro_bias_rps
         return np.asarray(self._gyro_last, float)
 
+    def _from_future(self, kind: str, t_us: int) -> bool:
+        """A sample stamped more than FUTURE_TOL_US after the newest IMU sample (the filter's clock) has a
+        wrong timestamp (a forward jump): the filter would fuse it at a time it has not reached, as if it
+        were measured then. Rejected and counted before any other check, so it leaves no trace."""
+        if self.t_imu_us >= 0 and t_us > self.t_imu_us + FUTURE_TOL_US:
+            self.n_meas_future[kind] += 1
+            return True
+        return False
+
     def on_mag(self, s) -> None:
+        if self._from_future("mag", s.t_us):
+            return
         if not self.sensors["mag"].put(s.t_us, s.m_b_gauss):
             return                            # a bit-identical repeat: not a new measurement
         self._ver += 1
@@ -167,6 +183,8 @@ class EstimatorTask:
         self._push("mag", s.t_us, s.m_b_gauss, (var, var, var))
 
     def on_baro(self, t_us: int, h_amsl_m: float) -> None:
+        if self._from_future("baro", t_us):
+            return
         if not self.sensors["baro"].put(t_us, h_amsl_m):
             return
         self._ver += 1
@@ -178,6 +196,8 @@ class EstimatorTask:
         self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (var,))
 
     def on_gnss(self, g) -> None:
+        if self._from_future("gnss", g.t_us):
+            return
         if not self.sensors["gnss"].put(g.t_us, g.p_ned_m, g.v_ned_mps):
             return
         if self.no_gnss_aid is not None:

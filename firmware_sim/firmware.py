@@ -318,7 +318,8 @@ class Firmware:
         return {
             "timing_us": sched.timing_report(),
             "counters": {**f.counters(), "imu_rejected_by_task": self.est.n_imu_rejected,
-                         "gnss_no_fix_by_driver": self.sensor_drv.n_no_fix},
+                         "gnss_no_fix_by_driver": self.sensor_drv.n_no_fix,
+                         **{f"{k}_future_by_task": n for k, n in self.est.n_meas_future.items()}},
             "fusion": self.fusion_report(),
             "telemetry": {**mav.stats, "signing": mav.signing, "inbound": dict(gcs.inp.stats),
                           "gcs": gcs.report(), "streams_sent": dict(tele.sent), "rates_hz": tele.rates_hz(),

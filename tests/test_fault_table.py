@@ -219,3 +219,50 @@ def test_gnss_outage_of_30s_in_a_turn(outage_run):
     assert t_back <= 5.0
     assert rep["counters"]["n_pos_reset"] <= 1 and rep["health"]["counters"]["gnss_pos_resets"] <= 1
     assert rep["numeric"]["nonfinite_checks"] == 0 and not np.isnan(e[t >= 5.0]).any()
+
+
+# --------------------------------------------------------------------------------------------------
+# Row: timestamp jumps, forward and backward → handled and counted; no state corruption
+# --------------------------------------------------------------------------------------------------
+# On the HIL link every sensor's message carries its sample time (DroneCAN's mag and baro do not: the
+# driver stamps them at reception, so a timestamp fault cannot reach them there). The IMU is the filter's
+# clock: its jumps are short; the aiding sensors' are ±300 ms, past both the delayed horizon and the
+# "from the future" tolerance (firmware_sim/estimator_task.py FUTURE_TOL_US = 100 ms).
+TSJ = (("imu", 6.0, 6.1, 20.0), ("imu", 7.0, 7.1, -20.0), ("mag", 8.0, 8.2, 300.0), ("mag", 9.0, 9.2, -300.0),
+       ("baro", 10.0, 10.2, 300.0), ("baro", 11.0, 11.2, -300.0), ("gnss", 12.0, 13.0, 300.0),
+       ("gnss", 14.0, 15.0, -300.0))
+TSJ_RMSE_FACTOR = 1.3        # every RMSE of the faulted run within 30 % of the clean run's (measured: ≤ 1.19×)
+
+
+@pytest.fixture(scope="module")
+def timestamp_runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("timestamps")
+    jumps = "".join(_fault("timestamp_jump", s, a, b, offset_ms=o) for s, a, b, o in TSJ)
+    hil = ("--links", "hil")
+    return _run(tmp, "timestamp_jumps", jumps, 20.0, args=hil), _run(tmp, "clean_hil", "", 20.0, args=hil)
+
+
+def test_timestamp_jumps_are_handled_and_counted(timestamp_runs):
+    (_, rep), _clean = timestamp_runs
+    c = rep["counters"]
+    # IMU: after the +20 ms window, 20 samples are stamped before the last one; in the −20 ms window, 20
+    # more: dropped and counted (dt ≤ 0), the filter's time stays monotonic
+    assert c["imu_rejected_by_task"] == 40 and c["n_bad_dt"] >= 40
+    # forward jumps of the aiding sensors: from the future, rejected before any other check
+    assert (c["mag_future_by_task"], c["baro_future_by_task"], c["gnss_future_by_task"]) == (10, 10, 5)
+    # backward jumps: older than the delayed horizon, late (10 + 10 + 5), never fused at the wrong time
+    assert c["n_meas_late"] >= 25
+    assert rep["fusion"]["gnss_pos"]["rejected"] == 0 and rep["health"]["counters"]["gnss_glitches"] == 0
+
+
+def test_timestamp_jumps_leave_no_state_corruption(timestamp_runs):
+    (out, rep), (_, clean) = timestamp_runs
+    est = _csv(out / "estimate.csv")
+    assert not np.isnan(est["qw"][est["t_us"] >= 1_000_000]).any()
+    q = np.stack([est[k] for k in ("qw", "qx", "qy", "qz")], axis=1)[est["t_us"] >= 1_000_000]
+    assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-5
+    assert rep["numeric"]["nonfinite_checks"] == 0 and rep["numeric"]["min_eig_P"] > 0.0
+    for group in ("attitude_rmse_deg", "position_rmse_m", "velocity_rmse_mps"):
+        for axis, v in rep[group].items():
+            assert v <= TSJ_RMSE_FACTOR * clean[group][axis], (group, axis, v, clean[group][axis])
+    assert rep["counters"]["n_pos_reset"] == rep["counters"]["n_vel_reset"] == 0
