@@ -35,6 +35,7 @@ from .data_validator import sensor_validators
 # a mag/baro/GNSS sample may be stamped after the newest IMU sample by the IMU link's latency (a few ms at
 # most); one stamped 100 ms or more ahead of it carries a wrong timestamp
 FUTURE_TOL_US = 100_000
+CLIP_FRACTION = 0.995        # an IMU axis at ≥ 99.5 % of the filter's limit is clipped (see __init__)
 
 FILTERS = {
     "eskf": "22-state ESKF: core 15 + magnetometer hard iron + baro bias + GNSS Gauss-Markov bias",
@@ -86,6 +87,14 @@ class EstimatorTask:
         self._gyro_last = np.zeros(3)
         self.n_imu_rejected = 0
         self.n_meas_future = {"mag": 0, "baro": 0, "gnss": 0}   # samples stamped ahead of the IMU clock
+        # IMU samples with an axis at the full scale (clipped: PX4 counts these as accel/gyro clipping). The
+        # firmware knows the full scale only as the filter's limits (samples beyond are rejected), which
+        # round the chip's range up: 35 rad/s for ±2000 °/s (34.91 rad/s), 16 g for ±16 g; an axis within
+        # CLIP_FRACTION of the limit is at full scale
+        self.n_accel_clipped = 0
+        self.n_gyro_clipped = 0
+        self._accel_clip = cfg.accel_limit_mps2 * CLIP_FRACTION
+        self._gyro_clip = cfg.gyro_limit_rps * CLIP_FRACTION
         self.fusions = 0                      # running count of fusions attempted (any kind)
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
         self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
@@ -133,6 +142,11 @@ class EstimatorTask:
         if type(g) is not np.ndarray or type(a) is not np.ndarray:
             g, a = np.asarray(g, float), np.asarray(a, float)
         self._imu_check(s.t_us, g.tobytes() + a.tobytes())
+        # clipping: an axis at the IMU's full scale (the filter's limit: beyond it a sample is rejected)
+        if a.max() >= self._accel_clip or a.min() <= -self._accel_clip:
+            self.n_accel_clipped += 1
+        if g.max() >= self._gyro_clip or g.min() <= -self._gyro_clip:
+            self.n_gyro_clipped += 1
         if self.input_log is not None:         # before alignment too: the horizon starts in the past
             self.input_log.on_imu(s.t_us, s.gyro_b_rps, s.accel_b_mps2)
         self.t_imu_us = s.t_us

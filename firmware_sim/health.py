@@ -43,7 +43,10 @@ SENSOR_FLAGS = {**{f"{k}_stale": b for k, b in SENSOR_STALE.items()},
 AID_MAG_HEADING_ONLY = 1 << 19        # the magnetometer is fused as a heading only
 AID_MAG_FAULT = 1 << 20               # the magnetometer is not fused
 AID_FLAGS = {"mag_heading_only": AID_MAG_HEADING_ONLY, "mag_fault": AID_MAG_FAULT}
-ALL_FLAGS = {**MAV_FLAGS, **NUMERIC_FLAGS, **AID_FLAGS, **SENSOR_FLAGS}
+# IMU clipping (estimator_task: an axis at full scale since the last evaluation): the accelerometer's raises
+# MAVLink's ESTIMATOR_ACCEL_ERROR ("accel_error"), the gyro's this bit
+GYRO_CLIPPING = 1 << 21
+ALL_FLAGS = {**MAV_FLAGS, **NUMERIC_FLAGS, **AID_FLAGS, **SENSOR_FLAGS, "gyro_clipping": GYRO_CLIPPING}
 # MAV_SEVERITY (common.xml) of the events below
 SEVERITY_ERROR, SEVERITY_WARNING, SEVERITY_INFO = 3, 4, 6
 # filter counter → (health counter, severity, STATUSTEXT of the event, at most 50 characters)
@@ -69,7 +72,8 @@ class Health:
         self.timeout_us = timeout_us
         self.flags = 0
         self.transitions: list[tuple[int, int]] = []
-        self.counters = {"numeric_faults": 0, "gnss_glitches": 0, **{c: 0 for c, _s, _t in AID_EVENTS.values()}}
+        self.counters = {"numeric_faults": 0, "gnss_glitches": 0, "accel_clipped": 0, "gyro_clipped": 0,
+                         **{c: 0 for c, _s, _t in AID_EVENTS.values()}}
         # (t_us, MAV_SEVERITY, text) of every aiding reset or fallback, in order: sent as STATUSTEXT
         self.events: list[tuple[int, int, str]] = []
         self._nonfinite_seen = 0
@@ -109,6 +113,12 @@ class Health:
             bits |= NUMERIC_NONFINITE_INPUT
             self.counters["numeric_faults"] += nonfinite - self._nonfinite_seen
             self._nonfinite_seen = nonfinite
+        if est.n_accel_clipped > self.counters["accel_clipped"]:
+            bits |= ESTIMATOR_ACCEL_ERROR
+            self.counters["accel_clipped"] = est.n_accel_clipped
+        if est.n_gyro_clipped > self.counters["gyro_clipped"]:
+            bits |= GYRO_CLIPPING
+            self.counters["gyro_clipped"] = est.n_gyro_clipped
         if est.numeric["min_eig_P"] <= 0.0:
             bits |= NUMERIC_COV_NOT_PD
         if est.numeric["max_q_norm_err"] > 1e-4:

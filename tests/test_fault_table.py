@@ -266,3 +266,40 @@ def test_timestamp_jumps_leave_no_state_corruption(timestamp_runs):
         for axis, v in rep[group].items():
             assert v <= TSJ_RMSE_FACTOR * clean[group][axis], (group, axis, v, clean[group][axis])
     assert rep["counters"]["n_pos_reset"] == rep["counters"]["n_vel_reset"] == 0
+
+
+# --------------------------------------------------------------------------------------------------
+# Row: IMU clipping in vibration → flagged, counted; no NaN
+# --------------------------------------------------------------------------------------------------
+# 150 Hz vibration added before the range clip of the default profile (±16 g, ±2000 °/s): 20 g on the
+# accelerometer for 0.5 s, 2500 °/s on the gyro for 0.2 s, three axes 120° apart (so at every sample at
+# least one axis is beyond its full scale)
+VIB_ACCEL = (8.0, 8.5)
+VIB_GYRO = (10.0, 10.2)
+
+
+@pytest.fixture(scope="module")
+def vibration_run(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("vibration")
+    faults = (_fault("vibration", "imu", *VIB_ACCEL, accel_amplitude_g=20.0, freq_hz=150.0)
+              + _fault("vibration", "imu", *VIB_GYRO, gyro_amplitude_dps=2500.0, freq_hz=150.0))
+    return _run(tmp, "vibration_clip", faults, 20.0)
+
+
+def test_imu_clipping_in_vibration_is_flagged_and_counted_without_nan(vibration_run):
+    out, rep = vibration_run
+    c, h = rep["counters"], rep["health"]
+    assert c["accel_clipped_by_task"] == h["counters"]["accel_clipped"] == 500      # every sample of 0.5 s
+    assert c["gyro_clipped_by_task"] == h["counters"]["gyro_clipped"] == 200
+    for flag, (t0, t1) in (("accel_error", VIB_ACCEL), ("gyro_clipping", VIB_GYRO)):
+        on = [t["t_us"] for t in h["transitions"] if flag in t["flags"]]
+        assert on and t0 * 1e6 <= on[0] <= t0 * 1e6 + 100_000, flag          # raised at the next 10 Hz check
+        off = [t["t_us"] for t in h["transitions"] if t["t_us"] > on[0] and flag not in t["flags"]]
+        assert off and t1 * 1e6 <= off[0] <= t1 * 1e6 + 200_000, flag        # and lowered after the window
+    assert flag not in h["flags"] and "accel_error" not in h["flags"]
+    est = _csv(out / "estimate.csv")
+    w = est["t_us"] >= 1_000_000
+    for k in ("qw", "qx", "qy", "qz", "pn_m", "pe_m", "pd_m", "vn_mps", "ve_mps", "vd_mps", "sigma_pn_m"):
+        assert np.all(np.isfinite(est[k][w])), k
+    assert rep["numeric"]["nonfinite_checks"] == 0 and rep["numeric"]["min_eig_P"] > 0.0
+    assert c["n_bad_imu"] == 0                                   # clipped samples are at, not beyond, the limit
