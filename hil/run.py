@@ -127,9 +127,10 @@ def _build_links(cfg: RunConfig, sc: dict, profile: dict):
         raise ScenarioError(f"unknown link mapping {mapping!r} (known: {', '.join(MAPPINGS)})")
     try:
         channel = channel_from_table(table.get("hil"))
+        can_channel = channel_from_table(table.get("can"), "links.can")
     except ValueError as e:
         raise ScenarioError(f"{sc.get('_path', sc['name'])}: {e}") from None
-    return build_links(mapping, lambda name: rng_stream(cfg.seed, name), hil_channel=channel,
+    return build_links(mapping, lambda name: rng_stream(cfg.seed, name), hil_channel=channel, can_channel=can_channel,
                        gnss_speed_acc_mps=float(profile["gnss"]["vel_sigma_mps"]),
                        zenoh_vehicle=cfg.zenoh_vehicle, px4_sim=cfg.px4_sim,
                        imu_latency_us=int(imu.get("latency_us", 0)), imu_jitter_us=int(imu.get("jitter_us", 0)))

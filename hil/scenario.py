@@ -50,7 +50,14 @@ SCHEMA = {
                       "loss": (_NUM, 0.0, 1.0), "burst_enter": (_NUM, 0.0, 1.0), "burst_exit": (_NUM, 0.0, 1.0),
                       "burst_loss_good": (_NUM, 0.0, 1.0), "burst_loss_bad": (_NUM, 0.0, 1.0),
                       "ber": (_NUM, 0.0, 1.0), "reorder": (_NUM, 0.0, 1.0), "reorder_delay_us": (int, 0, 10_000_000),
-                      "bandwidth_bps": (_NUM, 0.0, 1e10), "overhead_bytes": (int, 0, 1000)}},
+                      "bandwidth_bps": (_NUM, 0.0, 1e10), "overhead_bytes": (int, 0, 1000)},
+              # default mapping: the CAN bus's channel (links/dronecan_link.py: per-frame loss, bit errors that
+              # cost error frames and retransmissions, the receiving driver's delay and reordering)
+              "can": {"latency_us": (int, 0, 10_000_000), "jitter": (str, None, None), "jitter_us": (_NUM, 0.0, 1e7),
+                      "loss": (_NUM, 0.0, 1.0), "burst_enter": (_NUM, 0.0, 1.0), "burst_exit": (_NUM, 0.0, 1.0),
+                      "burst_loss_good": (_NUM, 0.0, 1.0), "burst_loss_bad": (_NUM, 0.0, 1.0),
+                      "ber": (_NUM, 0.0, 1.0), "reorder": (_NUM, 0.0, 1.0),
+                      "reorder_delay_us": (int, 0, 10_000_000)}},
     "wind": {"north_mps": (_NUM, -40.0, 40.0), "east_mps": (_NUM, -40.0, 40.0), "down_mps": (_NUM, -10.0, 10.0),
              "turbulence": (str, None, None)},
     # the firmware's parameters over the ones it derives from the declared parts (firmware_sim/tuning.py)
@@ -210,5 +217,6 @@ def _check_links(table: dict, where: str) -> None:
         raise ScenarioError(f"{where}: 'links.mapping' = {mapping!r} (allowed: {', '.join(MAPPINGS)})")
     try:
         channel_from_table(table.get("hil"))
+        channel_from_table(table.get("can"), "links.can")
     except ValueError as e:
         raise ScenarioError(f"{where}: {e}") from None

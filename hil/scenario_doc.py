@@ -40,6 +40,9 @@ TABLE_NOTES = {
     "links": "how the sensors reach the firmware (links/hil_mapping.py)",
     "links.imu": "the default mapping's IMU wire into the driver's FIFO (links/direct.py); default mapping only",
     "links.hil": "the seeded channel of the hil mapping (links/channel.py ChannelConfig); hil mapping only",
+    "links.can": "the seeded channel of the default mapping's CAN bus (links/dronecan_link.py: loss per frame, bit "
+                 "errors cost an error frame and a retransmission, delay and reordering in the receiving driver); "
+                 "default mapping only",
     "wind": "steady wind in the home NED frame plus Dryden turbulence (c172x and F450; the static plant has none)",
     "fault[]": "sensor faults by time window (hil/faults.py): see the fault kinds",
     "firmware": "the firmware's parameters over the ones it derives from the declared parts' datasheets "
@@ -106,6 +109,19 @@ _TOP = {
     "links.hil.reorder_delay_us": ("µs", None, "extra delay of a held-back message"),
     "links.hil.bandwidth_bps": ("bit/s", None, "line rate of a single FIFO line (0: unlimited)"),
     "links.hil.overhead_bytes": ("bytes", None, "bytes added to each message on the line (framing)"),
+    "links.can.latency_us": ("µs", None, "fixed delay of each delivered message in the receiving driver"),
+    "links.can.jitter": ("", None, "distribution of the extra delay, as links.hil.jitter"),
+    "links.can.jitter_us": ("µs", None, "scale of the jitter distribution"),
+    "links.can.loss": ("probability", None, "Bernoulli loss per frame (a lost frame breaks its transfer)"),
+    "links.can.burst_enter": ("probability", None, "Gilbert-Elliott Good→Bad transition per frame (0: no bursts)"),
+    "links.can.burst_exit": ("probability", None, "Gilbert-Elliott Bad→Good transition per frame (> 0 when "
+                                                  "burst_enter > 0); mean burst 1/burst_exit frames"),
+    "links.can.burst_loss_good": ("probability", None, "loss per frame in the Good state"),
+    "links.can.burst_loss_bad": ("probability", None, "loss per frame in the Bad state"),
+    "links.can.ber": ("probability", None, "bit error rate on the wire: a hit frame costs an error frame and is "
+                                           "retransmitted (CRC-15)"),
+    "links.can.reorder": ("probability", None, "a message is held back by reorder_delay_us with this probability"),
+    "links.can.reorder_delay_us": ("µs", None, "extra delay of a held-back message"),
     "wind.north_mps": ("m/s", "0", "steady wind velocity, north component (the direction the air moves)"),
     "wind.east_mps": ("m/s", "0", "steady wind velocity, east component"),
     "wind.down_mps": ("m/s", "0", "steady wind velocity, down component"),
@@ -128,11 +144,12 @@ def _firmware_notes() -> dict:
 
 #: string keys with a closed set of values (the validator checks each set)
 ENUMS = {"vehicle": _scenario.VEHICLES, "links.mapping": MAPPINGS, "links.hil.jitter": JITTER_KINDS,
+         "links.can.jitter": JITTER_KINDS,
          "wind.turbulence": TURBULENCE_LEVELS}
 
 
 def _channel_defaults() -> dict:
-    return {f"links.hil.{f.name}": f.default for f in fields(ChannelConfig)}
+    return {f"links.{t}.{f.name}": f.default for t in ("hil", "can") for f in fields(ChannelConfig)}
 
 
 def _fmt_default(v) -> str:

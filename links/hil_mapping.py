@@ -3,7 +3,8 @@
 ``default``: IMU on a direct (SPI-like) wire into the driver's FIFO (scenario ``[links.imu]`` ``latency_us``,
 ``jitter_us``: 0 by default, since the IMU samples on the scheduler's own 1 kHz grid; with latency + jitter past
 a tick a read finds the FIFO empty and the next one finds two samples); magnetometer, barometer and GNSS as
-DroneCAN transfers on one 1 Mbit/s CAN bus. (Telemetry over MAVLink and state over zenoh are outputs, set up by
+DroneCAN transfers on one 1 Mbit/s CAN bus, through the scenario's ``[links.can]`` channel (none by default).
+(Telemetry over MAVLink and state over zenoh are outputs, set up by
 the composer.)
 
 ``hil``: every sensor over MAVLink ``HIL_SENSOR`` (1 kHz IMU, with mag and baro when sampled) and
@@ -110,13 +111,14 @@ def channel_from_table(table: dict | None, where: str = "links.hil") -> ChannelC
 
 
 def build_links(mapping: str, rng_for: Callable[[str], np.random.Generator], *,
-                hil_channel: ChannelConfig | None = None, gnss_speed_acc_mps: float = 0.3,
+                hil_channel: ChannelConfig | None = None, can_channel: ChannelConfig | None = None,
+                gnss_speed_acc_mps: float = 0.3,
                 zenoh_vehicle: str = "sitl1", zenoh_sensor_listen: str | None = None,
                 px4_sim: str | None = None, px4_sim_connect_timeout_s: float = 10.0,
                 imu_latency_us: int = 0, imu_jitter_us: int = 0) -> LinkSet:
     if mapping == "default":
         imu = DirectLink("imu", imu_latency_us, imu_jitter_us, rng=rng_for("link/imu"))
-        can = DroneCanLink("can", rng=rng_for("link/can"), tx_timeout_us=CAN_TX_TIMEOUT_US)
+        can = DroneCanLink("can", rng=rng_for("link/can"), channel=can_channel, tx_timeout_us=CAN_TX_TIMEOUT_US)
 
         def report() -> dict:
             return {"imu": dict(imu.stats), "imu_fifo": dict(imu.fifo), "can": dict(can.stats),

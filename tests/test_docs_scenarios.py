@@ -195,7 +195,7 @@ def test_documented_defaults_are_the_ones_the_loaders_fill_in(tmp_path):
     assert hs.resolve_seed(sc, None) == (int(rows["seed"]["default"]), "default")
     chan = ChannelConfig()
     for path, row in rows.items():
-        if path.startswith("links.hil."):
+        if path.startswith(("links.hil.", "links.can.")):
             v = getattr(chan, path.split(".")[-1])
             assert row["default"] == (f'"{v}"' if isinstance(v, str) else f"{v:g}"), path
 

@@ -303,3 +303,55 @@ def test_imu_clipping_in_vibration_is_flagged_and_counted_without_nan(vibration_
         assert np.all(np.isfinite(est[k][w])), k
     assert rep["numeric"]["nonfinite_checks"] == 0 and rep["numeric"]["min_eig_P"] > 0.0
     assert c["n_bad_imu"] == 0                                   # clipped samples are at, not beyond, the limit
+
+
+# --------------------------------------------------------------------------------------------------
+# Row: 50 % link loss in bursts, corrupted and reordered frames (HIL and DroneCAN) → counted; degrades
+# gracefully; no exception
+# --------------------------------------------------------------------------------------------------
+# Gilbert-Elliott bursts with enter = exit: half the time in the Bad state (loses everything), mean burst
+# 1/exit messages (HIL: 20 messages, 20 ms of 1 kHz HIL_SENSOR) or frames (CAN: 10 frames); bit errors
+# (HIL: the MAVLink CRC rejects the frame; CAN: CRC-15, an error frame and a retransmission) and 2-5 %
+# of the messages held back 5 ms (overtaken: reordered)
+LOSSY = {
+    "hil": '\n[links]\nmapping = "hil"\n\n[links.hil]\nlatency_us = 300\njitter = "uniform"\njitter_us = 200\n'
+           "burst_enter = 0.05\nburst_exit = 0.05\nber = 1e-5\nreorder = 0.02\nreorder_delay_us = 5000\n",
+    "can": "\n[links.can]\nburst_enter = 0.1\nburst_exit = 0.1\nber = 1e-5\nreorder = 0.05\nreorder_delay_us = 5000\n",
+}
+# graceful: bounds on every axis's RMSE over the scored run (clean cruise, 30 s: position ≤ 2.2 m (down;
+# horizontal 1.95 m), attitude ≤ 0.36°, velocity ≤ 0.022 m/s)
+LOSSY_MAX_RMSE = {"position_rmse_m": 3.5, "attitude_rmse_deg": 2.0, "velocity_rmse_mps": 0.25}
+
+
+@pytest.fixture(scope="module", params=list(LOSSY))
+def lossy_run(request, tmp_path_factory):
+    tmp = tmp_path_factory.mktemp(f"lossy_{request.param}")
+    return request.param, _run(tmp, f"lossy_{request.param}", "", 30.0, extra=LOSSY[request.param])
+
+
+def test_lossy_link_is_counted_and_degrades_gracefully(lossy_run):
+    link, (out, rep) = lossy_run
+    L = rep["links"]
+    if link == "hil":
+        st, ch = L["hil"], L["hil_link"]["channel"]
+        assert 0.4 < st["dropped"] / st["sent"] < 0.6 and ch["lost_burst"] == st["dropped"]
+        assert st["corrupted"] > 0 and st["rejected"] >= st["corrupted"]            # the CRC caught every hit
+        assert ch["reordered"] > 0
+        # reordered IMU samples arrive after a newer one: dropped by the filter (dt ≤ 0) and counted
+        assert rep["counters"]["imu_rejected_by_task"] > 0 and rep["counters"]["n_bad_dt"] > 0
+        assert L["hil_link"]["samples"]["imu"]["delivered"] == rep["counters"]["n_imu"] + \
+            rep["counters"]["imu_rejected_by_task"]
+    else:
+        st, bus = L["can"], L["can_bus"]
+        assert 0.4 < bus["channel"]["lost_burst"] / bus["bus"]["frames"] < 0.6
+        assert st["dropped"] > 0.4 * st["sent"] and bus["rx_errors"]["missing"] > 0      # broken transfers
+        assert bus["channel"]["frames_hit"] > 0 and st["retransmitted"] == bus["channel"]["frames_hit"]
+        assert bus["channel"]["reordered"] > 0
+        assert rep["counters"]["n_imu"] == 30_000                                   # the IMU is not on the bus
+    # still converged and aided at the end, within the stated bounds, nothing non-finite
+    for group, bound in LOSSY_MAX_RMSE.items():
+        assert max(rep[group].values()) < bound, (group, rep[group])
+    assert {"attitude", "velocity_horiz", "pos_horiz_abs"} <= set(rep["health"]["flags"])
+    assert rep["numeric"]["nonfinite_checks"] == 0
+    assert all(f["fused"] > 0.15 * 30 * rate for f, rate in zip(
+        (rep["fusion"][k] for k in ("gnss_pos", "baro", "mag")), (5, 50, 50), strict=True))
