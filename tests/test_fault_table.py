@@ -355,3 +355,22 @@ def test_lossy_link_is_counted_and_degrades_gracefully(lossy_run):
     assert rep["numeric"]["nonfinite_checks"] == 0
     assert all(f["fused"] > 0.15 * 30 * rate for f, rate in zip(
         (rep["fusion"][k] for k in ("gnss_pos", "baro", "mag")), (5, 50, 50), strict=True))
+
+
+# --------------------------------------------------------------------------------------------------
+# The pieces behind the rows, one by one
+# --------------------------------------------------------------------------------------------------
+def test_a_pressure_that_is_not_positive_gives_a_nan_altitude_not_a_complex_number():
+    from firmware_sim.drivers import altitude_from_pressure
+
+    for p in (-1.0, 0.0, -np.inf, np.nan):
+        assert np.isnan(altitude_from_pressure(p)), p
+    assert altitude_from_pressure(np.inf) == -np.inf
+    assert abs(altitude_from_pressure(101325.0)) < 1e-9
+
+
+def test_a_fix_with_a_nonfinite_velocity_or_accuracy_still_encodes_gps_raw_int():
+    from firmware_sim.telemetry import _cm_u16, _mm_u32
+
+    assert _cm_u16(np.nan) == 0xFFFF and _cm_u16(51.44) == 5144 and _cm_u16(1e9) == 0xFFFE
+    assert _mm_u32(np.nan) == 0 and _mm_u32(np.inf) == 0 and _mm_u32(2.5) == 2500 and _mm_u32(1e12) == 2**32 - 1
