@@ -142,10 +142,14 @@ class EstimatorTask:
         if type(g) is not np.ndarray or type(a) is not np.ndarray:
             g, a = np.asarray(g, float), np.asarray(a, float)
         self._imu_check(s.t_us, g.tobytes() + a.tobytes())
-        # clipping: an axis at the IMU's full scale (the filter's limit: beyond it a sample is rejected)
-        if a.max() >= self._accel_clip or a.min() <= -self._accel_clip:
+        # clipping: an axis at the IMU's full scale (the filter's limit: beyond it a sample is rejected);
+        # on Python floats: numpy reductions of a 3-vector cost ~20x more, at 1 kHz
+        a0, a1, a2 = a.tolist()
+        g0, g1, g2 = g.tolist()
+        ca, cg = self._accel_clip, self._gyro_clip
+        if abs(a0) >= ca or abs(a1) >= ca or abs(a2) >= ca:
             self.n_accel_clipped += 1
-        if g.max() >= self._gyro_clip or g.min() <= -self._gyro_clip:
+        if abs(g0) >= cg or abs(g1) >= cg or abs(g2) >= cg:
             self.n_gyro_clipped += 1
         if self.input_log is not None:         # before alignment too: the horizon starts in the past
             self.input_log.on_imu(s.t_us, s.gyro_b_rps, s.accel_b_mps2)
