@@ -129,6 +129,7 @@ class SensorDriver(Driver):
         self.now = now if now is not None else (lambda: 0.0)
         self.fix_time = fix_time
         self.n_unknown = 0             # messages of a type this driver does not handle (dropped)
+        self.n_no_fix = 0              # GNSS fixes without a 3-D lock (no fix, or a position no wire can carry)
         self._handlers = {MagSample: self._mag, BaroSample: self._baro, GnssFix: self._gnss}
 
     def service(self, t_us: int) -> None:
@@ -167,3 +168,5 @@ class SensorDriver(Driver):
         g = gnss_to_ned(m, self.origin)
         if g is not None:
             self.on_gnss(g)
+        else:
+            self.n_no_fix += 1

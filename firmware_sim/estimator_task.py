@@ -42,6 +42,11 @@ from estimator.ukfm.filter import UkfmFilter
 from .data_validator import sensor_validators
 from .innovation_log import InnovationLog
 
+# a mag/baro/GNSS sample may be stamped after the newest IMU sample by the IMU link's latency (a few ms at
+# most); one stamped 100 ms or more ahead of it carries a wrong timestamp
+FUTURE_TOL_US = 100_000
+CLIP_FRACTION = 0.995        # an IMU axis at ≥ 99.5 % of the filter's limit is clipped (see __init__)
+
 FILTERS = {
     "eskf": "22-state ESKF: core 15 + magnetometer hard iron + baro bias + GNSS Gauss-Markov bias",
     "eskf15": "plain 15-state ESKF (attitude, velocity, position, gyro and accel bias)",
@@ -91,6 +96,15 @@ class EstimatorTask:
         self.t_imu_us = -1
         self._gyro_last = np.zeros(3)
         self.n_imu_rejected = 0
+        self.n_meas_future = {"mag": 0, "baro": 0, "gnss": 0}   # samples stamped ahead of the IMU clock
+        # IMU samples with an axis at the full scale (clipped: PX4 counts these as accel/gyro clipping). The
+        # firmware knows the full scale only as the filter's limits (samples beyond are rejected), which
+        # round the chip's range up: 35 rad/s for ±2000 °/s (34.91 rad/s), 16 g for ±16 g; an axis within
+        # CLIP_FRACTION of the limit is at full scale
+        self.n_accel_clipped = 0
+        self.n_gyro_clipped = 0
+        self._accel_clip = cfg.accel_limit_mps2 * CLIP_FRACTION
+        self._gyro_clip = cfg.gyro_limit_rps * CLIP_FRACTION
         self.fusions = 0                      # running count of fusions attempted (any kind)
         # the innovation log (None: off, the ring is not drained and counts its lost rows); drained
         # when the attempts since the last drain may reach half the ring (module docstring)
@@ -99,6 +113,7 @@ class EstimatorTask:
         self._drain_at = self._drain_every if innovation_log else float("inf")
         self.input_log = None                 # firmware_sim.input_log.InputLog, for post-flight replay
         self.sensors = sensor_validators()    # stuck-value and timeout checks, before fusion (data_validator.py)
+        self._imu_check = self.sensors["imu"].put_key
         self.numeric = {"checks": 0, "nonfinite_checks": 0, "min_eig_P": float("inf"), "max_q_norm_err": 0.0}
         self._filter_imu = f.imu
         self._aligned = False
@@ -137,6 +152,20 @@ class EstimatorTask:
             self.n_imu_rejected += 1          # non-finite, out of range or out of order
             return
         self.fusions += r                     # fusions this sample caused (for latency probes)
+        # stuck-IMU check (flag only: the sample propagates either way, see data_validator.sensor_validators)
+        g, a = s.gyro_b_rps, s.accel_b_mps2
+        if type(g) is not np.ndarray or type(a) is not np.ndarray:
+            g, a = np.asarray(g, float), np.asarray(a, float)
+        self._imu_check(s.t_us, g.tobytes() + a.tobytes())
+        # clipping: an axis at the IMU's full scale (the filter's limit: beyond it a sample is rejected);
+        # on Python floats: numpy reductions of a 3-vector cost ~20x more, at 1 kHz
+        a0, a1, a2 = a.tolist()
+        g0, g1, g2 = g.tolist()
+        ca, cg = self._accel_clip, self._gyro_clip
+        if abs(a0) >= ca or abs(a1) >= ca or abs(a2) >= ca:
+            self.n_accel_clipped += 1
+        if abs(g0) >= cg or abs(g1) >= cg or abs(g2) >= cg:
+            self.n_gyro_clipped += 1
         if self.fusions >= self._drain_at:
             self.drain_attempts()
         if self.input_log is not None:         # before alignment too: the horizon starts in the past
@@ -167,7 +196,18 @@ class EstimatorTask:
             return np.asarray(self._gyro_last, float) - self.filter.gyro_bias_rps
         return np.asarray(self._gyro_last, float)
 
+    def _from_future(self, kind: str, t_us: int) -> bool:
+        """A sample stamped more than FUTURE_TOL_US after the newest IMU sample (the filter's clock) has a
+        wrong timestamp (a forward jump): the filter would fuse it at a time it has not reached, as if it
+        were measured then. Rejected and counted before any other check, so it leaves no trace."""
+        if self.t_imu_us >= 0 and t_us > self.t_imu_us + FUTURE_TOL_US:
+            self.n_meas_future[kind] += 1
+            return True
+        return False
+
     def on_mag(self, s) -> None:
+        if self._from_future("mag", s.t_us):
+            return
         if not self.sensors["mag"].put(s.t_us, s.m_b_gauss):
             return                            # a bit-identical repeat: not a new measurement
         self._ver += 1
@@ -178,6 +218,8 @@ class EstimatorTask:
         self._push("mag", s.t_us, s.m_b_gauss, (var, var, var))
 
     def on_baro(self, t_us: int, h_amsl_m: float) -> None:
+        if self._from_future("baro", t_us):
+            return
         if not self.sensors["baro"].put(t_us, h_amsl_m):
             return
         self._ver += 1
@@ -189,6 +231,8 @@ class EstimatorTask:
         self._push("baro", t_us, (h_amsl_m - self.baro_offset_m,), (var,))
 
     def on_gnss(self, g) -> None:
+        if self._from_future("gnss", g.t_us):
+            return
         if not self.sensors["gnss"].put(g.t_us, g.p_ned_m, g.v_ned_mps):
             return
         if self.no_gnss_aid is not None:

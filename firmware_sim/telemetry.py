@@ -126,7 +126,8 @@ _NUMERIC_BITS = sum(NUMERIC_FLAGS.values())
 # SYS_STATUS health bit of each validated sensor, cleared while it is stale or timed out (data_validator.py)
 _SENSOR_HEALTH_BIT = {"mag": mavlink2.MAV_SYS_STATUS_SENSOR_3D_MAG,
                       "baro": mavlink2.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE,
-                      "gnss": mavlink2.MAV_SYS_STATUS_SENSOR_GPS}
+                      "gnss": mavlink2.MAV_SYS_STATUS_SENSOR_GPS,
+                      "imu": mavlink2.MAV_SYS_STATUS_SENSOR_3D_GYRO | mavlink2.MAV_SYS_STATUS_SENSOR_3D_ACCEL}
 
 
 def euler_zyx(q) -> tuple[float, float, float]:
