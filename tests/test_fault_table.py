@@ -373,4 +373,6 @@ def test_a_fix_with_a_nonfinite_velocity_or_accuracy_still_encodes_gps_raw_int()
     from firmware_sim.telemetry import _cm_u16, _mm_u32
 
     assert _cm_u16(np.nan) == 0xFFFF and _cm_u16(51.44) == 5144 and _cm_u16(1e9) == 0xFFFE
-    assert _mm_u32(np.nan) == 0 and _mm_u32(np.inf) == 0 and _mm_u32(2.5) == 2500 and _mm_u32(1e12) == 2**32 - 1
+    # unknown (NaN) or not a length: UINT32_MAX, the largest uncertainty, never 0 (which would claim a perfect fix)
+    assert _mm_u32(np.nan) == 2**32 - 1 and _mm_u32(np.inf) == 2**32 - 1 and _mm_u32(-1.0) == 2**32 - 1
+    assert _mm_u32(2.5) == 2500 and _mm_u32(1e12) == 2**32 - 1
