@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import ROOT, kfsitl
+from tests.pty_cli import cli_on_a_terminal
 from tools.campaign_spec import spec_from_flags
 from tools.campaign_store import ResultStore, read_parquet
 from tools.campaign_task import is_host_time
@@ -247,34 +248,9 @@ def test_rejected_override_fails_its_runs_and_compare_flags_3x_gyro_noise(main_c
 
 def _on_a_terminal(args: list[str], timeout: float = 600) -> tuple[int, str]:
     """Run the CLI with stdout on a pseudo-terminal; (exit code, what it printed there)."""
-    import pty
-    import select
-
-    master, slave = pty.openpty()
-    p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], cwd=ROOT, stdout=slave, stderr=subprocess.PIPE,
-                         env=dict(os.environ, MPLBACKEND="Agg", COLUMNS="120"), start_new_session=True)
-    os.close(slave)
-    chunks, deadline = [], time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            r, _, _ = select.select([master], [], [], 0.5)
-            if r:
-                try:
-                    data = os.read(master, 65536)
-                except OSError:             # the child closed the terminal
-                    break
-                if not data:
-                    break
-                chunks.append(data)
-            elif p.poll() is not None:
-                break
-        p.wait(timeout=60)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-        os.close(master)
-    return p.returncode, b"".join(chunks).decode(errors="replace")
+    rc, out = cli_on_a_terminal(args, dict(os.environ, MPLBACKEND="Agg", COLUMNS="120"), timeout,
+                                stderr_on_terminal=False, wait_s=60)
+    return rc, out.decode(errors="replace")
 
 
 @pytest.mark.timeout(600)

@@ -6,15 +6,11 @@ from __future__ import annotations
 import io
 import os
 import re
-import select
-import signal
-import subprocess
-import sys
-import time
 
 import pytest
 
 from tests.conftest import ROOT, kfsitl
+from tests.pty_cli import cli_on_a_terminal
 from tools.progress import (
     ProgressBar,
     bar_enabled,
@@ -33,35 +29,9 @@ TIMED = ("  real-time factor", "  estimator step")
 
 def on_a_terminal(args: list[str], timeout: float = 300) -> tuple[int, bytes]:
     """Run the CLI with stdout and stderr on one pseudo-terminal (as in a user's shell): (exit code, bytes)."""
-    import pty
-
-    master, slave = pty.openpty()
     env = dict(os.environ, MPLBACKEND="Agg", COLUMNS="140", LINES="40", TERM="xterm-256color")
     env.pop("NO_COLOR", None)
-    p = subprocess.Popen([sys.executable, "-m", "tools.cli", *args], cwd=ROOT, stdin=subprocess.DEVNULL,
-                         stdout=slave, stderr=slave, env=env, start_new_session=True)
-    os.close(slave)
-    chunks, deadline = [], time.monotonic() + timeout
-    try:
-        while time.monotonic() < deadline:
-            r, _, _ = select.select([master], [], [], 0.5)
-            if r:
-                try:
-                    data = os.read(master, 65536)
-                except OSError:             # the child closed the terminal
-                    break
-                if not data:
-                    break
-                chunks.append(data)
-            elif p.poll() is not None:
-                break
-        p.wait(timeout=30)
-    finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait()
-        os.close(master)
-    return p.returncode, b"".join(chunks)
+    return cli_on_a_terminal(args, env, timeout)
 
 
 def screen_lines(text: str) -> list[str]:
