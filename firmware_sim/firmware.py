@@ -288,6 +288,15 @@ class Firmware:
         """params.txt: the final values, live edits included."""
         write_param_file(path, self.params.values())
 
+    def record_bytes(self) -> int:
+        """Bytes held by the per-event records kept for the report: the scheduler's task and frame timings and the
+        latency probe's samples (one int64 per task run, frame and latency event). They grow with the flight by
+        design (the report's percentiles are exact); a soak subtracts them from the resident-memory growth."""
+        sched, probe = self.sched, self.probe
+        arrays = [sched.frame_ns, *(a for t in sched.tasks for a in (t.durations_ns, t.starts_ns)),
+                  *probe.samples.values(), *probe.delivered_t_us.values(), *probe.fused_t_us.values()]
+        return sum(len(a) * a.itemsize for a in arrays)
+
     def close(self) -> None:
         """Close the telemetry socket, the tlog and the zenoh session (call once, after the loop)."""
         self.mav.close()

@@ -81,6 +81,7 @@ class RunConfig:
     record_sensors: Path | None = None     # write what reached the firmware's ports here (hil/sensor_stream.py)
     sensors: object = None                 # hil.sensor_stream.SensorStream: replay it instead of plant + links
     firmware_overrides: dict | None = None  # extra [firmware] keys on top of the scenario's (origin "override")
+    observe: object = None                 # callable(fw, tick) after each block's ticks: read-only (tools/soak.py)
 
 
 @dataclass
@@ -244,6 +245,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     record = rec.row
     stop = cfg.stop or (lambda: False)
     srec = rig.srec
+    observe = cfg.observe
     while tick < n_ticks and not stop():
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
@@ -278,6 +280,8 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         if srec is not None:
             srec.after_block(tb)       # the block's receives are in: drain them into the stream's columns
         tick += len(tb_t)
+        if observe is not None:
+            observe(fw, tick)
         if cfg.progress is not None and (tick % progress_every) < BLOCK:
             cfg.progress(tick / n_ticks)
     return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": layer_ns,

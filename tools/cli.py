@@ -157,6 +157,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     add_campaign_parser(sub)      # tools/campaign_cli.py
     add_report_parser(sub)        # tools/report_cli.py
+    from tools.soak import add_soak_parser  # kfsitl soak (tools/soak.py)
+
+    add_soak_parser(sub, FILTERS)
     from tools.info_cli import add_info_commands  # scenarios --schema, sensor-profiles, faults (tools/info_cli.py)
 
     add_info_commands(sub)
@@ -193,6 +196,10 @@ def _dispatch(args) -> int:
         return cmd_campaign(args)
     if args.cmd == "report":
         return cmd_report(args)
+    if args.cmd == "soak":
+        from tools.soak import cmd_soak
+
+        return cmd_soak(args)
     if args.cmd == "profile":
         from tools.profile import cmd_profile
 

@@ -1,0 +1,124 @@
+"""The soak (issue 17): a 2-minute lockstep flight per dtype meets every criterion; the checker fails on bad figures.
+
+The hour-long soak is `make soak` (tools/soak.py); here it is 2 simulated minutes, so the memory criterion
+counts after the first 30 s and the p99 windows are the first and last 20 % (24 s each).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from hil.scenario import load_scenario
+from tests.conftest import kfsitl
+from tools import soak
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+def test_two_minute_soak_meets_every_criterion(dtype):
+    r = soak.soak_one(load_scenario("soak"), dtype, 2.0, seed=1)
+    assert r["simulated_s"] == 120.0 and r["samples"] == 120
+    assert r["samples_before_alignment"] < 10      # aligned within seconds: the checks cover the flight
+    assert r["memory"]["settle_s"] == 30.0 and r["p99_window_s"] == 24.0
+    verdicts = {v["criterion"]: v for v in r["verdicts"]}
+    assert set(verdicts) == {"no NaN", "P symmetric", "P positive definite", "quaternion norm", "memory",
+                             "task p99 drift"}
+    failed = [f"{k}: {v['figure']}" for k, v in verdicts.items() if not v["pass"]]
+    assert not failed, failed
+    # the figures themselves, against the issue's limits
+    assert r["min_eig"] > 0.0
+    assert r["max_q_norm_err"] <= 1e-6
+    assert r["max_asymmetry_rel"] <= 1e-6
+    assert r["memory"]["net_mb"] <= 5.0
+    rated = {k: v for k, v in r["p99_us"].items() if min(v["runs_first"], v["runs_last"]) >= soak.MIN_WINDOW_RUNS}
+    assert {"drivers", "estimator", "telemetry"} <= set(rated)
+    for v in rated.values():
+        assert abs(v["last_us"] / v["first_us"] - 1.0) <= 0.20
+
+
+def _good(n: int = 120) -> dict:
+    """Figures of a healthy soak: per-second series and the summaries ``check`` takes."""
+    t = np.arange(1.0, n + 1.0)
+    rss = (300e6 + 1e5 * np.sin(t)).tolist()              # flat, 0.1 MB of noise
+    memory = soak.mem_growth(t.tolist(), rss, [0.0] * n, 30.0)
+    p99 = {"estimator": {"first_us": 50.0, "last_us": 52.0, "runs_first": 24000, "runs_last": 24000},
+           "housekeeping": {"first_us": 10.0, "last_us": 90.0, "runs_first": 24, "runs_last": 24}}
+    return {"finite": [None] + [True] * (n - 1), "asymmetry_rel": [None] + [0.0] * (n - 1),
+            "min_eig": [None] + [1e-9] * (n - 1), "q_norm_err": [None] + [1e-12] * (n - 1),
+            "memory": memory, "p99": p99}
+
+
+def _failed(fig: dict) -> set:
+    return {name for name, ok, _ in soak.check(**fig) if not ok}
+
+
+def test_checker_passes_a_healthy_soak_and_ignores_tasks_too_rare_for_a_p99():
+    assert _failed(_good()) == set()
+
+
+def test_checker_fails_each_bad_figure():
+    fig = _good()
+    fig["min_eig"][60] = -1e-12                            # P not positive definite at one sample
+    assert _failed(fig) == {"P positive definite"}
+
+    fig = _good()
+    fig["q_norm_err"][90] = 1e-5                           # ‖q‖ off by 1e-5
+    assert _failed(fig) == {"quaternion norm"}
+
+    fig = _good()
+    fig["finite"][100] = False                             # a NaN somewhere in the state
+    fig["min_eig"][100] = float("nan")
+    assert _failed(fig) == {"no NaN", "P positive definite"}
+
+    fig = _good()
+    fig["asymmetry_rel"][10] = 1e-3
+    assert _failed(fig) == {"P symmetric"}
+
+    n = 120                                                # RSS growing 10 MB after the settling time
+    t = np.arange(1.0, n + 1.0)
+    fig = _good()
+    fig["memory"] = soak.mem_growth(t.tolist(), (300e6 + np.clip(t - 30.0, 0, None) / 90.0 * 10e6).tolist(),
+                                    [0.0] * n, 30.0)
+    assert fig["memory"]["net_mb"] == pytest.approx(10.0)
+    assert _failed(fig) == {"memory"}
+
+    fig = _good()                                          # estimator p99 drifting 30 %
+    fig["p99"]["estimator"]["last_us"] = 65.0
+    assert _failed(fig) == {"task p99 drift"}
+    fig["p99"]["estimator"]["last_us"] = 35.0              # and downwards
+    assert _failed(fig) == {"task p99 drift"}
+
+
+def test_memory_growth_is_counted_net_of_the_run_records():
+    """10 MB of RSS growth that is exactly the run's by-design records is not a leak; 10 MB beyond them is."""
+    n = 120
+    t = np.arange(1.0, n + 1.0)
+    records = (t / n * 10e6).tolist()
+    rss = (300e6 + t / n * 10e6).tolist()
+    m = soak.mem_growth(t.tolist(), rss, records, 30.0)
+    assert m["raw_mb"] == pytest.approx(7.5) and abs(m["net_mb"]) < 1e-6
+    rss_leak = (np.asarray(rss) + np.clip(t - 30.0, 0, None) / 90.0 * 10e6).tolist()
+    assert soak.mem_growth(t.tolist(), rss_leak, records, 30.0)["net_mb"] == pytest.approx(10.0)
+
+
+def test_p99_windows_cut_the_task_durations_at_the_sample_times():
+    s = soak.Sampler()
+    s.t_s = [1.0, 2.0, 3.0, 4.0, 5.0]
+    s.task_runs = {"estimator": [1000, 2000, 3000, 4000, 5000]}
+    ns = np.concatenate([np.full(2000, 10_000), np.full(1000, 50_000), np.full(2000, 20_000)])   # 10, 50, 20 µs
+    w = soak.p99_windows({"estimator": ns}, s, 2.0)["estimator"]
+    assert w == {"first_us": 10.0, "last_us": 20.0, "runs_first": 2000, "runs_last": 2000}
+
+
+@pytest.mark.parametrize("args, names", [
+    (["--minutes", "0"], "--minutes"),
+    (["--minutes", "abc"], "--minutes"),
+    (["--scenario", "no_such_scenario"], "no_such_scenario"),
+    (["--dtype", "float16"], "--dtype"),
+])
+def test_bad_soak_input_is_one_error_line_and_exit_2(args, names):
+    r = kfsitl("soak", *args, timeout=120)
+    assert r.returncode == 2, r.stderr
+    errors = [ln for ln in r.stderr.splitlines() if "error:" in ln]
+    assert len(errors) == 1 and names in errors[0], r.stderr
+    assert "Traceback" not in r.stderr
