@@ -30,7 +30,7 @@ def test_two_minute_soak_meets_every_criterion(dtype):
     assert r["max_q_norm_err"] <= 1e-6
     assert r["max_asymmetry_rel"] <= 1e-6
     assert r["memory"]["net_mb"] <= 5.0
-    rated = {k: v for k, v in r["p99_us"].items() if min(v["runs_first"], v["runs_last"]) >= soak.MIN_WINDOW_RUNS}
+    rated = {k: v for k, v in r["p99_us"].items() if v["runs_first"] >= soak.MIN_RUNS_PER_S * v["seconds_first"]}
     assert {"drivers", "estimator", "telemetry"} <= set(rated)
     for v in rated.values():
         assert abs(v["last_us"] / v["first_us"] - 1.0) <= 0.20
@@ -41,8 +41,9 @@ def _good(n: int = 120) -> dict:
     t = np.arange(1.0, n + 1.0)
     rss = (300e6 + 1e5 * np.sin(t)).tolist()              # flat, 0.1 MB of noise
     memory = soak.mem_growth(t.tolist(), rss, [0.0] * n, 30.0)
-    p99 = {"estimator": {"first_us": 50.0, "last_us": 52.0, "runs_first": 24000, "runs_last": 24000},
-           "housekeeping": {"first_us": 10.0, "last_us": 90.0, "runs_first": 24, "runs_last": 24}}
+    win = {"runs_first": 24000, "runs_last": 24000, "seconds_first": 24, "seconds_last": 24}
+    p99 = {"estimator": {"first_us": 50.0, "last_us": 52.0, **win},
+           "housekeeping": {"first_us": 10.0, "last_us": 90.0, **win, "runs_first": 24, "runs_last": 24}}
     return {"finite": [None] + [True] * (n - 1), "asymmetry_rel": [None] + [0.0] * (n - 1),
             "min_eig": [None] + [1e-9] * (n - 1), "q_norm_err": [None] + [1e-12] * (n - 1),
             "memory": memory, "p99": p99}
@@ -101,13 +102,16 @@ def test_memory_growth_is_counted_net_of_the_run_records():
     assert soak.mem_growth(t.tolist(), rss_leak, records, 30.0)["net_mb"] == pytest.approx(10.0)
 
 
-def test_p99_windows_cut_the_task_durations_at_the_sample_times():
+def test_p99_windows_cut_the_task_durations_at_the_sample_times_and_resist_a_loaded_second():
     s = soak.Sampler()
-    s.t_s = [1.0, 2.0, 3.0, 4.0, 5.0]
-    s.task_runs = {"estimator": [1000, 2000, 3000, 4000, 5000]}
-    ns = np.concatenate([np.full(2000, 10_000), np.full(1000, 50_000), np.full(2000, 20_000)])   # 10, 50, 20 µs
-    w = soak.p99_windows({"estimator": ns}, s, 2.0)["estimator"]
-    assert w == {"first_us": 10.0, "last_us": 20.0, "runs_first": 2000, "runs_last": 2000}
+    s.t_s = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+    s.task_runs = {"estimator": [1000, 2000, 3000, 4000, 5000, 6000]}
+    sec = [np.full(1000, v) for v in (10_000, 10_000, 10_000, 50_000, 20_000, 20_000)]   # µs: 10, 10, 10, 50, 20, 20
+    sec[1][:50] = 900_000                           # second 2: the host was busy (5 % of its runs at 900 µs)
+    w = soak.p99_windows({"estimator": np.concatenate(sec)}, s, 3.0)["estimator"]
+    assert w["first_us"] == 10.0 and w["pooled_first_us"] == 900.0      # median of 10, 900, 10 µs
+    assert w["last_us"] == 20.0 and w["pooled_last_us"] == 50.0         # seconds 4-6: 50, 20, 20 µs
+    assert (w["runs_first"], w["runs_last"], w["seconds_first"], w["seconds_last"]) == (3000, 3000, 3, 3)
 
 
 @pytest.mark.parametrize("args, names", [

@@ -20,8 +20,9 @@ Criteria (``check``; the limits are ``LIMITS``): no non-finite value in any samp
 resident memory grows ≤ 5 MB after the settling time (60 s; a quarter of a soak shorter than 10 min), counted
 net of the run's by-design records (the timing/latency arrays above and the recorder's 10 ms truth rows,
 ``RECORDER_ROW_BYTES`` each), with the raw growth reported too; each task's p99 host duration drifts ≤ 20 %
-between the first and the last window (5 min; 20 % of a soak shorter than 25 min), for the tasks with at least
-``MIN_WINDOW_RUNS`` runs in each window (the 1 Hz and 10 Hz tasks have too few for a p99).
+between the first and the last window (5 min; 20 % of a soak shorter than 25 min), as the median of the
+per-second p99s of each window (``p99_windows``), for the tasks with at least ``MIN_RUNS_PER_S`` runs per second
+(the 1 kHz ones; the 1, 10 and 50 Hz tasks have too few runs in a second for a p99).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 LIMITS = {"asymmetry_rel": 1e-6, "min_eig": 0.0, "q_norm_err": 1e-6, "mem_growth_mb": 5.0, "p99_drift": 0.20}
-MIN_WINDOW_RUNS = 1000
+MIN_RUNS_PER_S = 500     # a per-second p99 needs a few hundred runs: the 1 kHz tasks (drivers, estimator, telemetry)
 # bytes of one 10 ms row of the recorder's zero-initialised (lazily paged) arrays, written as the flight goes:
 # t_us int64, truth q (4), p (3), v (3) float64, valid bool (hil/recorder.py); the estimate rows are NaN-filled
 # at allocation, so they are resident from the start
@@ -156,19 +157,29 @@ def windows_s(duration_s: float) -> tuple[float, float]:
 
 
 def p99_windows(task_ns: dict, samples: Sampler, window_s: float) -> dict:
-    """{task: {first_us, last_us, runs_first, runs_last}}: p99 host duration over the first and last window."""
+    """{task: figures} of the first and last window of ``window_s`` seconds of flight.
+
+    ``first_us`` / ``last_us``: the median over the window's seconds of each second's p99 host duration (µs),
+    which a few seconds of load from the host's other processes do not move, while a task that really got
+    slower is slower in every second; ``pooled_first_us`` / ``pooled_last_us``: the p99 of all the window's
+    runs together; ``runs_first`` / ``runs_last``: how many runs each window has.
+    """
     t = np.asarray(samples.t_s)
     out = {}
     for name, runs in samples.task_runs.items():
-        runs = np.asarray(runs)
+        edges = np.concatenate([[0], np.asarray(runs, np.int64)])   # runs done before each second, then at its end
         d_us = np.asarray(task_ns[name], np.int64) / 1000.0
-        i_first = int(runs[np.searchsorted(t, window_s, side="right") - 1]) if t[0] <= window_s else 0
-        k_last = int(np.searchsorted(t, t[-1] - window_s, side="left"))     # runs done when the last window opens
-        i_last = int(runs[k_last]) if t[0] < t[-1] - window_s else 0
-        first, last = d_us[:i_first], d_us[i_last:]
-        out[name] = {"first_us": float(np.percentile(first, 99)) if first.size else None,
-                     "last_us": float(np.percentile(last, 99)) if last.size else None,
-                     "runs_first": int(first.size), "runs_last": int(last.size)}
+        first = np.flatnonzero(t <= window_s)
+        last = np.flatnonzero(t > t[-1] - window_s)
+        fig = {}
+        for key, sec in (("first", first), ("last", last)):
+            per_s = [np.percentile(d_us[edges[k]:edges[k + 1]], 99) for k in sec if edges[k + 1] > edges[k]]
+            pooled = d_us[edges[sec[0]]:edges[sec[-1] + 1]] if sec.size else d_us[:0]
+            fig[f"{key}_us"] = float(np.median(per_s)) if per_s else None
+            fig[f"pooled_{key}_us"] = float(np.percentile(pooled, 99)) if pooled.size else None
+            fig[f"runs_{key}"] = int(pooled.size)
+            fig[f"seconds_{key}"] = int(sec.size)
+        out[name] = fig
     return out
 
 
@@ -207,8 +218,8 @@ def check(finite, asymmetry_rel, min_eig, q_norm_err, memory: dict, p99: dict, l
                 f"RSS growth after {memory['settle_s']:g} s, net of the run's records: {memory['net_mb']:+.2f} MB "
                 f"(limit {limits['mem_growth_mb']:g} MB; raw {memory['raw_mb']:+.2f} MB, records "
                 f"{memory['records_mb']:+.2f} MB)"))
-    rated = {k: v for k, v in p99.items() if min(v["runs_first"], v["runs_last"]) >= MIN_WINDOW_RUNS
-             and v["first_us"]}
+    rated = {k: v for k, v in p99.items() if v["first_us"] and v["last_us"]
+             and min(v["runs_first"] / v["seconds_first"], v["runs_last"] / v["seconds_last"]) >= MIN_RUNS_PER_S}
     drift = {k: (v["last_us"] - v["first_us"]) / v["first_us"] for k, v in rated.items()}
     if drift:
         name = max(drift, key=lambda k: abs(drift[k]))
@@ -217,7 +228,7 @@ def check(finite, asymmetry_rel, min_eig, q_norm_err, memory: dict, p99: dict, l
                 + ", ".join(f"{k} {v * 100:+.1f} %" for k, v in drift.items()) + ")")
         out.append(("task p99 drift", bool(abs(drift[name]) <= limits["p99_drift"]), text))
     else:
-        out.append(("task p99 drift", False, f"no task has {MIN_WINDOW_RUNS} runs in both windows"))
+        out.append(("task p99 drift", False, f"no task has {MIN_RUNS_PER_S} runs per second in both windows"))
     return out
 
 
