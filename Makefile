@@ -8,7 +8,7 @@ WARM   := $(VENV)/.kernels-warm
 KERNEL_SRC := $(wildcard estimator/*.py estimator/*/*.py)
 ARGS   ?=
 
-.PHONY: run test lint bench clean clean-cache setup
+.PHONY: run test lint bench soak clean clean-cache setup
 
 setup: $(STAMP) $(WARM)
 
@@ -35,6 +35,13 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/kfsitl bench kernels
+
+# issue 17's soak: an hour of simulated flight per dtype (float32, then float64), checked each simulated second;
+# a few minutes of CPU; not part of `make test` (tests/test_soak.py is its 2-minute version)
+SOAK_MINUTES ?= 60
+soak: setup
+	@mkdir -p runs
+	$(BIN)/kfsitl soak --minutes $(SOAK_MINUTES) --dtype both --json runs/soak.json
 
 clean-cache:
 	find . -path ./.venv -prune -o -name '*.nbi' -print -o -name '*.nbc' -print | xargs rm -f
