@@ -40,7 +40,7 @@ def _good(n: int = 120) -> dict:
     """Figures of a healthy soak: per-second series and the summaries ``check`` takes."""
     t = np.arange(1.0, n + 1.0)
     rss = (300e6 + 1e5 * np.sin(t)).tolist()              # flat, 0.1 MB of noise
-    memory = soak.mem_growth(t.tolist(), rss, [0.0] * n, 30.0)
+    memory = soak.mem_growth(t.tolist(), rss, [0.0] * n, 30.0, 24.0)
     win = {"runs_first": 24000, "runs_last": 24000, "seconds_first": 24, "seconds_last": 24}
     p99 = {"estimator": {"first_us": 50.0, "last_us": 52.0, **win},
            "housekeeping": {"first_us": 10.0, "last_us": 90.0, **win, "runs_first": 24, "runs_last": 24}}
@@ -75,11 +75,11 @@ def test_checker_fails_each_bad_figure():
     fig["asymmetry_rel"][10] = 1e-3
     assert _failed(fig) == {"P symmetric"}
 
-    n = 120                                                # RSS growing 10 MB after the settling time
+    n = 120                                                # RSS growing 10 MB between the two windows
     t = np.arange(1.0, n + 1.0)
     fig = _good()
-    fig["memory"] = soak.mem_growth(t.tolist(), (300e6 + np.clip(t - 30.0, 0, None) / 90.0 * 10e6).tolist(),
-                                    [0.0] * n, 30.0)
+    fig["memory"] = soak.mem_growth(t.tolist(), (300e6 + np.clip(t - 54.0, 0, 42.0) / 42.0 * 10e6).tolist(),
+                                    [0.0] * n, 30.0, 24.0)
     assert fig["memory"]["net_mb"] == pytest.approx(10.0)
     assert _failed(fig) == {"memory"}
 
@@ -90,16 +90,22 @@ def test_checker_fails_each_bad_figure():
     assert _failed(fig) == {"task p99 drift"}
 
 
-def test_memory_growth_is_counted_net_of_the_run_records():
-    """10 MB of RSS growth that is exactly the run's by-design records is not a leak; 10 MB beyond them is."""
+def test_memory_growth_is_counted_net_of_the_run_records_and_ignores_a_passing_spike():
+    """Growth that is exactly the run's by-design records is not a leak; 10 MB beyond them is; a spike is neither."""
     n = 120
     t = np.arange(1.0, n + 1.0)
-    records = (t / n * 10e6).tolist()
-    rss = (300e6 + t / n * 10e6).tolist()
-    m = soak.mem_growth(t.tolist(), rss, records, 30.0)
-    assert m["raw_mb"] == pytest.approx(7.5) and abs(m["net_mb"]) < 1e-6
-    rss_leak = (np.asarray(rss) + np.clip(t - 30.0, 0, None) / 90.0 * 10e6).tolist()
-    assert soak.mem_growth(t.tolist(), rss_leak, records, 30.0)["net_mb"] == pytest.approx(10.0)
+    records = (t / n * 12e6).tolist()                      # 0.1 MB/s of records
+    rss = 300e6 + t / n * 12e6
+    m = soak.mem_growth(t.tolist(), rss.tolist(), records, 30.0, 24.0)
+    # medians at t = 42.5 and 108.5 s: 66 s of 0.1 MB/s
+    assert m["raw_mb"] == pytest.approx(m["records_mb"]) and m["raw_mb"] == pytest.approx(6.65)
+    assert abs(m["net_mb"]) < 1e-6
+    spiked = rss.copy()
+    spiked[70:73] += 20e6                                  # a reallocation's moment: old and new buffer resident
+    m = soak.mem_growth(t.tolist(), spiked.tolist(), records, 30.0, 24.0)
+    assert abs(m["net_mb"]) < 1e-6 and m["net_peak_mb"] == pytest.approx(20.0, abs=0.5)
+    leak = rss + np.clip(t - 54.0, 0, 42.0) / 42.0 * 10e6
+    assert soak.mem_growth(t.tolist(), leak.tolist(), records, 30.0, 24.0)["net_mb"] == pytest.approx(10.0)
 
 
 def test_p99_windows_cut_the_task_durations_at_the_sample_times_and_resist_a_loaded_second():

@@ -30,7 +30,10 @@ from __future__ import annotations
 import ctypes
 import ctypes.util
 import json
+import os
+import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -101,9 +104,12 @@ class Sampler:
     rss_bytes: list = field(default_factory=list)
     record_bytes: list = field(default_factory=list)
     plant_rss_bytes: list = field(default_factory=list)
+    cpu_share: list = field(default_factory=list)      # this process's CPU time / wall time over the second
+    load_1min: list = field(default_factory=list)      # the host's 1-minute load average
     task_runs: dict = field(default_factory=dict)     # task name -> runs so far, at each sample
     n_before_alignment: int = 0
     _next_tick: int = 1000
+    _clocks: tuple = (0.0, 0.0)
 
     def __call__(self, fw, tick: int) -> None:
         if tick < self._next_tick:
@@ -112,6 +118,11 @@ class Sampler:
         for t in fw.sched.tasks:
             self.task_runs.setdefault(t.name, []).append(len(t.durations_ns))
         self.t_s.append(tick / 1000.0)
+        wall, cpu = time.perf_counter(), time.process_time()
+        w0, c0 = self._clocks
+        self.cpu_share.append((cpu - c0) / (wall - w0) if w0 and wall > w0 else None)
+        self._clocks = (wall, cpu)
+        self.load_1min.append(os.getloadavg()[0])
         _trim_heap()
         self.rss_bytes.append(_rss_bytes())
         self.record_bytes.append(fw.record_bytes() + (tick // 10) * RECORDER_ROW_BYTES)
@@ -183,16 +194,39 @@ def p99_windows(task_ns: dict, samples: Sampler, window_s: float) -> dict:
     return out
 
 
-def mem_growth(t_s, rss_bytes, record_bytes, settle_s: float) -> dict:
-    """RSS growth after ``settle_s`` (the largest value after it minus the value at it), raw and net of records, MB."""
+def p99_per_second(task_ns: dict, samples: Sampler) -> dict:
+    """{task: [p99 µs of each simulated second]} for the tasks with ``MIN_RUNS_PER_S`` runs a second (JSON series)."""
+    out = {}
+    for name, runs in samples.task_runs.items():
+        edges = np.concatenate([[0], np.asarray(runs, np.int64)])
+        if edges[-1] < MIN_RUNS_PER_S * len(runs):
+            continue
+        d_us = np.asarray(task_ns[name], np.int64) / 1000.0
+        out[name] = [round(float(np.percentile(d_us[a:b], 99)), 2) if b > a else None
+                     for a, b in zip(edges[:-1], edges[1:], strict=True)]
+    return out
+
+
+def mem_growth(t_s, rss_bytes, record_bytes, settle_s: float, window_s: float) -> dict:
+    """Resident-memory growth after ``settle_s``, in MB: raw, and net of the run's records (``record_bytes``).
+
+    The growth is the median over the last ``window_s`` seconds minus the median over the ``window_s`` seconds
+    from ``settle_s`` on: reallocating the records (tens of MB each by the end of an hour) moves the RSS by a
+    few MB for a moment, up and down, which a leak does not; ``net_peak_mb`` is the largest excursion.
+    """
     t = np.asarray(t_s, float)
     rss = np.asarray([np.nan if v is None else v for v in rss_bytes], float)
     rec = np.asarray(record_bytes, float)
-    k = int(np.searchsorted(t, settle_s, side="left"))
-    k = min(k, t.size - 1)
+    k = min(int(np.searchsorted(t, settle_s, side="left")), t.size - 1)
+    first = (t >= t[k]) & (t <= t[k] + window_s)
+    last = t > t[-1] - window_s
     net = rss - rec
-    return {"settle_s": float(t[k]), "raw_mb": float(np.nanmax(rss[k:]) - rss[k]) / 1e6,
-            "net_mb": float(np.nanmax(net[k:]) - net[k]) / 1e6, "records_mb": float(rec[-1] - rec[k]) / 1e6,
+
+    def growth(x):
+        return float(np.nanmedian(x[last]) - np.nanmedian(x[first])) / 1e6
+
+    return {"settle_s": float(t[k]), "window_s": float(window_s), "raw_mb": growth(rss), "net_mb": growth(net),
+            "records_mb": growth(rec), "net_peak_mb": float(np.nanmax(net[k:]) - net[k]) / 1e6,
             "rss_start_mb": float(rss[k]) / 1e6, "rss_end_mb": float(rss[-1]) / 1e6}
 
 
@@ -217,7 +251,8 @@ def check(finite, asymmetry_rel, min_eig, q_norm_err, memory: dict, p99: dict, l
     out.append(("memory", bool(memory["net_mb"] <= limits["mem_growth_mb"]),
                 f"RSS growth after {memory['settle_s']:g} s, net of the run's records: {memory['net_mb']:+.2f} MB "
                 f"(limit {limits['mem_growth_mb']:g} MB; raw {memory['raw_mb']:+.2f} MB, records "
-                f"{memory['records_mb']:+.2f} MB)"))
+                f"{memory['records_mb']:+.2f} MB; medians of the first and last {memory['window_s']:g} s; "
+                f"peak {memory['net_peak_mb']:+.2f} MB)"))
     rated = {k: v for k, v in p99.items() if v["first_us"] and v["last_us"]
              and min(v["runs_first"] / v["seconds_first"], v["runs_last"] / v["seconds_last"]) >= MIN_RUNS_PER_S}
     drift = {k: (v["last_us"] - v["first_us"]) / v["first_us"] for k, v in rated.items()}
@@ -232,6 +267,16 @@ def check(finite, asymmetry_rel, min_eig, q_norm_err, memory: dict, p99: dict, l
     return out
 
 
+def _host_windows(samples: Sampler, window_s: float) -> dict:
+    """The host's state in the first and last p99 window: this process's mean CPU share and the 1-min load."""
+    t = np.asarray(samples.t_s)
+    share = np.asarray([np.nan if v is None else v for v in samples.cpu_share], float)
+    load = np.asarray(samples.load_1min, float)
+    first, last = t <= window_s, t > t[-1] - window_s
+    return {"cpu_share_first": float(np.nanmean(share[first])), "cpu_share_last": float(np.nanmean(share[last])),
+            "load_first": float(load[first].mean()), "load_last": float(load[last].mean())}
+
+
 def soak_one(sc: dict, dtype: str, minutes: float, seed: int, filter_name: str = "eskf") -> dict:
     """One soak run: the figures and verdicts of one dtype (a dict, JSON-ready)."""
     from hil.run import RunConfig, run
@@ -243,7 +288,7 @@ def soak_one(sc: dict, dtype: str, minutes: float, seed: int, filter_name: str =
                         out_dir=None, mavlink_out=None, quiet=True, consistency=False, observe=sampler))
     wall_s, cpu_s = time.perf_counter() - wall0, time.process_time() - cpu0
     settle_s, window_s = windows_s(duration_s)
-    memory = mem_growth(sampler.t_s, sampler.rss_bytes, sampler.record_bytes, settle_s)
+    memory = mem_growth(sampler.t_s, sampler.rss_bytes, sampler.record_bytes, settle_s, window_s)
     plant = [v for v in sampler.plant_rss_bytes if v is not None]
     p99 = p99_windows(res.raw["task_ns"], sampler, window_s)
     verdicts = check(sampler.finite, sampler.asymmetry_rel, sampler.min_eig, sampler.q_norm_err, memory, p99)
@@ -259,12 +304,14 @@ def soak_one(sc: dict, dtype: str, minutes: float, seed: int, filter_name: str =
         "max_q_norm_err": max((x for x in sampler.q_norm_err if x is not None), default=None),
         "memory": memory, "memory_process": "firmware (this process, /proc/self/status VmRSS)",
         "plant_rss_mb": {"first": plant[0] / 1e6, "last": plant[-1] / 1e6} if plant else None,
-        "p99_window_s": window_s, "p99_us": p99,
+        "p99_window_s": window_s, "p99_us": p99, "host": _host_windows(sampler, window_s),
         "frame_overruns": res.frame["overruns"],
         "verdicts": [{"criterion": c, "pass": ok, "figure": text} for c, ok, text in verdicts],
         "series": {"t_s": sampler.t_s, "min_eig": sampler.min_eig, "asymmetry_rel": sampler.asymmetry_rel,
                    "q_norm_err": sampler.q_norm_err, "rss_bytes": sampler.rss_bytes,
-                   "record_bytes": sampler.record_bytes, "plant_rss_bytes": sampler.plant_rss_bytes},
+                   "record_bytes": sampler.record_bytes, "plant_rss_bytes": sampler.plant_rss_bytes,
+                   "p99_us": p99_per_second(res.raw["task_ns"], sampler), "cpu_share": sampler.cpu_share,
+                   "load_1min": sampler.load_1min},
     }
 
 
@@ -312,16 +359,31 @@ def cmd_soak(args) -> int:
               f"to {args.minutes * 60.0:g} s", file=sys.stderr)
     runs = []
     for dt in dtypes:
-        r = soak_one(sc, dt, args.minutes, seed, args.filter)
+        r = soak_one(sc, dt, args.minutes, seed, args.filter) if len(dtypes) == 1 else \
+            _soak_in_child(args, dt)          # one process per dtype: the second run must not reuse the first's heap
         runs.append(r)
+        h = r["host"]
         print(f"soak {args.filter} {dt}: {r['simulated_s']:g} s simulated in {r['wall_s']:.0f} s wall "
-              f"({r['cpu_s']:.0f} s CPU), {r['samples']} samples")
+              f"({r['cpu_s']:.0f} s CPU), {r['samples']} samples; host: CPU share {h['cpu_share_first']:.2f} → "
+              f"{h['cpu_share_last']:.2f}, load {h['load_first']:.1f} → {h['load_last']:.1f} (first → last window)")
         for v in r["verdicts"]:
             print(f"  {'PASS' if v['pass'] else 'FAIL'}  {v['criterion']}: {v['figure']}")
         sys.stdout.flush()
     if args.json:
         Path(args.json).write_text(json.dumps({"limits": LIMITS, "runs": runs}, indent=1, default=float) + "\n")
     return 0 if all(v["pass"] for r in runs for v in r["verdicts"]) else 1
+
+
+def _soak_in_child(args, dtype: str) -> dict:
+    """One dtype's soak in a fresh interpreter (``kfsitl soak --dtype DTYPE --json TMP``); its figures."""
+    with tempfile.TemporaryDirectory(prefix="kfsitl-soak-") as tmp:
+        out = Path(tmp) / "soak.json"
+        cmd = [sys.executable, "-m", "tools.cli", "soak", "--minutes", repr(args.minutes), "--dtype", dtype,
+               "--scenario", args.scenario, "--filter", args.filter, "--json", str(out)]
+        p = subprocess.run(cmd, stdout=subprocess.DEVNULL, check=False)
+        if not out.exists():
+            raise RuntimeError(f"the {dtype} soak exited with {p.returncode} and no figures")
+        return json.loads(out.read_text())["runs"][0]
 
 
 if __name__ == "__main__":       # python -m tools.soak: the same as kfsitl soak
