@@ -108,15 +108,15 @@ def test_memory_growth_is_counted_net_of_the_run_records_and_ignores_a_passing_s
     assert soak.mem_growth(t.tolist(), leak.tolist(), records, 30.0, 24.0)["net_mb"] == pytest.approx(10.0)
 
 
-def test_p99_windows_cut_the_task_durations_at_the_sample_times_and_resist_a_loaded_second():
+def test_p99_windows_cut_the_task_durations_at_the_sample_times():
     s = soak.Sampler()
     s.t_s = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
     s.task_runs = {"estimator": [1000, 2000, 3000, 4000, 5000, 6000]}
     sec = [np.full(1000, v) for v in (10_000, 10_000, 10_000, 50_000, 20_000, 20_000)]   # µs: 10, 10, 10, 50, 20, 20
     sec[1][:50] = 900_000                           # second 2: the host was busy (5 % of its runs at 900 µs)
     w = soak.p99_windows({"estimator": np.concatenate(sec)}, s, 3.0)["estimator"]
-    assert w["first_us"] == 10.0 and w["pooled_first_us"] == 900.0      # median of 10, 900, 10 µs
-    assert w["last_us"] == 20.0 and w["pooled_last_us"] == 50.0         # seconds 4-6: 50, 20, 20 µs
+    assert w["median_first_us"] == 10.0 and w["first_us"] == 900.0      # median of 10, 900, 10 µs; pooled
+    assert w["median_last_us"] == 20.0 and w["last_us"] == 50.0         # seconds 4-6: 50, 20, 20 µs
     assert (w["runs_first"], w["runs_last"], w["seconds_first"], w["seconds_last"]) == (3000, 3000, 3, 3)
 
 

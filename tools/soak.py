@@ -20,8 +20,7 @@ Criteria (``check``; the limits are ``LIMITS``): no non-finite value in any samp
 resident memory grows ≤ 5 MB after the settling time (60 s; a quarter of a soak shorter than 10 min), counted
 net of the run's by-design records (the timing/latency arrays above and the recorder's 10 ms truth rows,
 ``RECORDER_ROW_BYTES`` each), with the raw growth reported too; each task's p99 host duration drifts ≤ 20 %
-between the first and the last window (5 min; 20 % of a soak shorter than 25 min), as the median of the
-per-second p99s of each window (``p99_windows``), for the tasks with at least ``MIN_RUNS_PER_S`` runs per second
+between the first and the last window (5 min; 20 % of a soak shorter than 25 min; ``p99_windows``), for the tasks with at least ``MIN_RUNS_PER_S`` runs per second
 (the 1 kHz ones; the 1, 10 and 50 Hz tasks have too few runs in a second for a p99).
 """
 
@@ -170,10 +169,11 @@ def windows_s(duration_s: float) -> tuple[float, float]:
 def p99_windows(task_ns: dict, samples: Sampler, window_s: float) -> dict:
     """{task: figures} of the first and last window of ``window_s`` seconds of flight.
 
-    ``first_us`` / ``last_us``: the median over the window's seconds of each second's p99 host duration (µs),
-    which a few seconds of load from the host's other processes do not move, while a task that really got
-    slower is slower in every second; ``pooled_first_us`` / ``pooled_last_us``: the p99 of all the window's
-    runs together; ``runs_first`` / ``runs_last``: how many runs each window has.
+    ``first_us`` / ``last_us``: the p99 host duration (µs) of all the window's runs together (the criterion);
+    ``median_first_us`` / ``median_last_us``: the median over the window's seconds of each second's p99, which
+    a few seconds of load from the host's other processes do not move (but which flips with the count of a
+    task's rare heavy runs in a second: the drivers' GNSS fixes, the telemetry's 10 Hz messages);
+    ``runs_first`` / ``runs_last``: how many runs each window has.
     """
     t = np.asarray(samples.t_s)
     out = {}
@@ -186,8 +186,8 @@ def p99_windows(task_ns: dict, samples: Sampler, window_s: float) -> dict:
         for key, sec in (("first", first), ("last", last)):
             per_s = [np.percentile(d_us[edges[k]:edges[k + 1]], 99) for k in sec if edges[k + 1] > edges[k]]
             pooled = d_us[edges[sec[0]]:edges[sec[-1] + 1]] if sec.size else d_us[:0]
-            fig[f"{key}_us"] = float(np.median(per_s)) if per_s else None
-            fig[f"pooled_{key}_us"] = float(np.percentile(pooled, 99)) if pooled.size else None
+            fig[f"{key}_us"] = float(np.percentile(pooled, 99)) if pooled.size else None
+            fig[f"median_{key}_us"] = float(np.median(per_s)) if per_s else None
             fig[f"runs_{key}"] = int(pooled.size)
             fig[f"seconds_{key}"] = int(sec.size)
         out[name] = fig
