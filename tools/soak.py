@@ -19,9 +19,11 @@ Criteria (``check``; the limits are ``LIMITS``): no non-finite value in any samp
 (relative asymmetry ≤ 1e-6) and positive definite (minimum eigenvalue > 0) at every sample; |‖q‖ − 1| ≤ 1e-6;
 resident memory grows ≤ 5 MB after the settling time (60 s; a quarter of a soak shorter than 10 min), counted
 net of the run's by-design records (the timing/latency arrays above and the recorder's 10 ms truth rows,
-``RECORDER_ROW_BYTES`` each), with the raw growth reported too; each task's p99 host duration drifts ≤ 20 %
-between the first and the last window (5 min; 20 % of a soak shorter than 25 min; ``p99_windows``), for the tasks with at least ``MIN_RUNS_PER_S`` runs per second
-(the 1 kHz ones; the 1, 10 and 50 Hz tasks have too few runs in a second for a p99).
+``RECORDER_ROW_BYTES`` each) as the difference of the medians of the first and last window (``mem_growth``),
+with the raw growth reported too; each task's p99 host duration drifts ≤ 20 % between the first and the last
+window (5 min; 20 % of a soak shorter than 25 min; ``p99_windows``), for the tasks with at least
+``MIN_RUNS_PER_S`` runs per second (the 1 kHz ones: the 1, 10 and 50 Hz tasks are reported, not rated).
+A soak of both dtypes runs each in its own interpreter, so that the second does not reuse the first's heap.
 """
 
 from __future__ import annotations
