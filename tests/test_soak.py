@@ -132,3 +132,19 @@ def test_bad_soak_input_is_one_error_line_and_exit_2(args, names):
     errors = [ln for ln in r.stderr.splitlines() if "error:" in ln]
     assert len(errors) == 1 and names in errors[0], r.stderr
     assert "Traceback" not in r.stderr
+
+
+def test_sampling_leaves_the_run_bit_identical():
+    """The soak's per-second sampling only reads: the estimate and truth rows equal a plain run's, bit for bit."""
+    from hil.run import RunConfig, run
+
+    sc = load_scenario("soak")
+    kw = {"scenario": sc, "dtype": "float64", "seed": 1, "duration_s": 20.0, "mavlink_out": None, "quiet": True,
+          "consistency": False}
+    sampler = soak.Sampler()
+    watched, plain = run(RunConfig(**kw, observe=sampler)), run(RunConfig(**kw))
+    assert len(sampler.t_s) == 20 and sampler.n_before_alignment < 20
+    for part in ("estimate", "truth"):
+        for k, a in getattr(plain, part).items():
+            assert np.array_equal(getattr(watched, part)[k], a, equal_nan=True), (part, k)
+    assert np.array_equal(watched.valid, plain.valid)
