@@ -372,8 +372,22 @@ def cmd_soak(args) -> int:
             print(f"  {'PASS' if v['pass'] else 'FAIL'}  {v['criterion']}: {v['figure']}")
         sys.stdout.flush()
     if args.json:
-        Path(args.json).write_text(json.dumps({"limits": LIMITS, "runs": runs}, indent=1, default=float) + "\n")
+        Path(args.json).write_text(json.dumps(_strict({"limits": LIMITS, "runs": runs}), indent=1,
+                                              allow_nan=False) + "\n")
     return 0 if all(v["pass"] for r in runs for v in r["verdicts"]) else 1
+
+
+def _strict(obj):
+    """``obj`` with every non-finite float as None (strict JSON: a NaN figure is a null)."""
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if np.isfinite(obj) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    return obj
 
 
 def _soak_in_child(args, dtype: str) -> dict:
