@@ -83,6 +83,7 @@ class RunConfig:
     sensors: object = None                 # hil.sensor_stream.SensorStream: replay it instead of plant + links
     firmware_overrides: dict | None = None  # extra [firmware] keys on top of the scenario's (origin "override")
     innovation_log: bool = True            # keep every fusion attempt (innovations.csv); False: for its cost bench
+    observe: object = None                 # callable(fw, tick) after each block's ticks: read-only (tools/soak.py)
 
 
 @dataclass
@@ -261,6 +262,7 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
     stop = cfg.stop or (lambda: False)
     progress, total_s = _progress_hook(cfg, n_ticks)
     srec = rig.srec
+    observe = cfg.observe
     while tick < n_ticks:              # stop() is asked before each tick, below
         c0 = clock()
         tb = plant.step_block(min(BLOCK, n_ticks - tick))
@@ -304,6 +306,8 @@ def _loop(cfg: RunConfig, rig: _Rig, rec: Recorder, n_ticks: int) -> dict:
         tick += done
         if done < len(tb_t):
             break
+        if observe is not None:
+            observe(fw, tick)
         progress(tick * TICK_US / 1e6, total_s)
     return {"wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "layer_ns": layer_ns,
             "ticks": tick}
