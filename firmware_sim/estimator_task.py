@@ -38,6 +38,7 @@ from estimator.eskf.filter import Eskf, EskfConfig
 from estimator.inekf.filter import Inekf
 from estimator.mekf.nav import MekfNav
 from estimator.ukfm.filter import UkfmFilter
+from estimator.ukfm.ukf import UT_DEFAULTS
 
 from .data_validator import sensor_validators
 from .innovation_log import InnovationLog
@@ -53,8 +54,14 @@ FILTERS = {
     "iekf": "the 22-state ESKF with the iterated update (Gauss-Newton on the single-step MAP, IKFoM form)",
     "inekf": "22-state right-invariant EKF on SE2(3) (R, v, p) + IMU biases, hard iron, baro and GNSS bias",
     "mekf": "9-state MEKF AHRS (attitude, gyro and accelerometer bias): GNSS-velocity tilt + magnetic heading",
-    "ukfm": "UKF on the manifold over the ESKF's 22 states (sigma-point peer, delayed horizon; ~100x the ESKF's cost)",
+    "ukf": "scaled-UT UKF on the manifold over the ESKF's 22 states (2n+1 points, alpha=1 beta=2 kappa=0; "
+           "sigma-point peer, delayed horizon; ~100x the ESKF's cost)",
+    "ckf": "cubature Kalman filter on the manifold over the ESKF's 22 states (2n points at +-sqrt(n); "
+           "the UT with alpha=1 beta=0 kappa=0; ~100x the ESKF's cost)",
+    "ukfm": "alias of ukf: Brossard et al.'s UKF-M is the 2n+1-point scaled UT (their alpha 1e-3 is replaced "
+            "by 1 for float32; see estimator/ukfm/ukf.py)",
 }
+FILTER_ALIASES = {"ukfm": "ukf"}     # names that run another filter (``replay --filter all`` skips them)
 
 
 def make_filter(name: str, dtype, cfg: EskfConfig) -> NavFilter:
@@ -65,8 +72,10 @@ def make_filter(name: str, dtype, cfg: EskfConfig) -> NavFilter:
         return Eskf(dataclasses.replace(cfg, iterated=True), layout="eskf", dtype=dtype)
     if name == "inekf":
         return Inekf(cfg, dtype=dtype)
-    if name == "ukfm":
-        return UkfmFilter(cfg, layout="eskf", dtype=dtype)
+    if name in ("ukf", "ukfm"):
+        return UkfmFilter(cfg, layout="eskf", dtype=dtype, points="ut", name=name, **UT_DEFAULTS)
+    if name == "ckf":
+        return UkfmFilter(cfg, layout="eskf", dtype=dtype, points="cubature", name=name)
     if name == "mekf":
         return MekfNav(cfg, dtype=dtype)
     raise ValueError(f"unknown filter {name!r} (known: {', '.join(FILTERS)})")

@@ -62,7 +62,7 @@ __all__ = ["SNAP", "SNAP_LEN", "Firmware", "FirmwareConfig"]
 
 TICK_US = 1000
 GCS_IN_OFFSET_US = 10_000
-STATE_LOG_FILTERS = ("eskf", "eskf15", "iekf", "ukfm")   # filters with an x, P for NEES (StateLog)
+STATE_LOG_FILTERS = ("eskf", "eskf15", "iekf", "ukf", "ckf", "ukfm")   # filters with an x, P for NEES (StateLog)
 INPUT_LOG_FILTERS = ("eskf", "eskf15")                   # filters the RTS replay (tools/smooth.py) can replay
 
 

@@ -31,6 +31,8 @@ CASES: dict[str, list[str]] = {
     "inekf": ["--filter", "inekf"],
     "mekf": ["--filter", "mekf"],
     "ukfm": ["--filter", "ukfm"],
+    "ukf": ["--filter", "ukf"],
+    "ckf": ["--filter", "ckf"],
     "eskf-hil": ["--filter", "eskf", "--links", "hil"],
     "eskf-zenoh": ["--filter", "eskf", "--links", "zenoh"],
 }

@@ -1,4 +1,5 @@
-"""``--filter ukfm``: the UKF-M peer (ukfm.py) run like the ESKF, on a delayed fusion horizon.
+"""``--filter ukf`` / ``ckf`` (``ukfm`` = ``ukf``): the UKF-M peer (ukf.py) run like the ESKF, on a delayed
+fusion horizon, with the scaled unscented transform (``points="ut"``) or the cubature rule (``"cubature"``).
 
 Same structure as the ESKF firmware filter, so the two compare on the same SITL runs:
 
@@ -43,9 +44,13 @@ class UkfmFilter:
     name = "ukfm"
     estimates_position = True
 
-    def __init__(self, config: EskfConfig | None = None, layout: str = "eskf", dtype=np.float64):
+    def __init__(self, config: EskfConfig | None = None, layout: str = "eskf", dtype=np.float64,
+                 points: str = "cubature", name: str = "ukfm", **ut):
+        """``points`` and ``ut`` (alpha, beta, kappa, form) as ``ukf.Ukfm``; ``name`` the --filter name."""
         self.cfg = c = config or EskfConfig()
-        self.u = Ukfm(c, layout=layout, dtype=dtype)
+        self.name = name
+        self._points = (points, ut)
+        self.u = Ukfm(c, layout=layout, dtype=dtype, points=points, **ut)
         self.layout = L = self.u.layout
         self.prm = self.u.prm
         self.dtype = np.dtype(dtype)
@@ -125,7 +130,7 @@ class UkfmFilter:
 
     def warmup(self) -> None:
         """Compile the UKF and nominal kernels on a scratch copy (no state is touched)."""
-        w = Ukfm(self.cfg, layout=self.layout.name, dtype=self.dtype)
+        w = Ukfm(self.cfg, layout=self.layout.name, dtype=self.dtype, points=self._points[0], **self._points[1])
         w.start(self.x.copy(), np.eye(self.layout.ndx))
         w.predict(np.zeros(3), np.array([0.0, 0.0, -9.8]), 0.01)
         w.fuse("baro", (0.0,), (1.0,))

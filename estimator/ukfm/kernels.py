@@ -7,21 +7,26 @@ eskf_manifold.eskf_plus)::
     x ⊞ ξ = [q ⊗ Exp(ξ_θ), every other block + ξ_block]
     x ⊟ x0 = [Log(q0⁻¹ ⊗ q), differences]
 
-Sigma points (2n, no centre point, all weights 1/(2n), spread √n·α): ξ_±j = ±α√n L[:, j] with
-P = L Lᵀ (in-place Cholesky). With this choice every weight is positive (the negative centre
-weight of the classic λ < 0 parameterisation is a known UKF trap) and Σ w ξ ξᵀ = α² P exactly,
-which is rescaled by 1/α².
+Sigma points: ξ_±j = ±√(n + λ) L[:, j] with P = L Lᵀ (in-place Cholesky), weights Wᵢ = 1/(2(n + λ)),
+and for the scaled UT a centre ξ₀ = 0 with weights Wm₀, Wc₀ (estimator/reference/sigma_points.py's
+definitions; the cubature rule is λ = 0, Wm₀ = Wc₀ = 0, the UT with α = 1, β = 0, κ = 0). The point set
+arrives as the vector ``sp`` (``SP_*`` below, built by ukf.point_params).
 
 Propagation (every covariance interval dt with the interval's mean IMU sample): the mean is the
-propagated centre x̂⁺ = f(x̂, u); each χ_j = x̂ ⊞ ξ_j is propagated with the same u and
-P⁺ = (1/α²) Σ w (f(χ_j) ⊟ x̂⁺)(·)ᵀ + Q_d, Q_d the ESKF's discretised noise (additive in the
-tangent space, as ``eskf_jacobians.discrete_Q``). f is the ESKF's kinematics:
+propagated centre x̂⁺ = f(x̂, u) (UKF-M's choice); each χ_j = x̂ ⊞ ξ_j is propagated with the same u and,
+with ξ_j⁺ = f(χ_j) ⊟ x̂⁺ and ξ̄ = Σ Wᵢ ξᵢ⁺, P⁺ = Σ Wᵢ ξᵢ⁺ ξᵢ⁺ᵀ + k ξ̄ ξ̄ᵀ + Q_d: the central form (about the
+propagated centre, the point the filter keeps), with k = max(β − α², 0). For β ≥ α² this is the standard
+form Σ Wcᵢ (ξᵢ⁺ − ξ̄)(·)ᵀ of Brossard et al. exactly (the parallel-axis identity); for β < α² the negative
+term is dropped, so P⁺ stays positive definite for any α, β, κ. Q_d is the ESKF's discretised noise
+(additive in the tangent space, as ``eskf_jacobians.discrete_Q``). f is the ESKF's kinematics:
 q ← q ⊗ Exp(ω dt), v ← v + (R(q ⊗ Exp(ω dt/2)) f + g) dt, p ← p + ½(v + v⁺) dt, the random-walk
 biases held and the GNSS Gauss-Markov bias decayed, b ← e^{−dt/τ} b (its mean obeys the same
 first-order model as its error; the ESKF's nominal step holds it instead).
 
-Update: χ_j = x̂ ⊞ ξ_j, y_j = h(χ_j), ŷ = Σ w y_j, S = (1/α²) Σ w (y_j − ŷ)(·)ᵀ + R,
-P_ξy = (1/α²) Σ w ξ_j (y_j − ŷ)ᵀ, K = P_ξy S⁻¹ (Cholesky solve), x̂ ← x̂ ⊞ K(z − ŷ),
+Update: χ_j = x̂ ⊞ ξ_j, y_j = h(χ_j), y₀ = h(x̂), ŷ = Wm₀ y₀ + Σ Wᵢ y_j, S = Σ Wcᵢ (y_j − ŷ)(·)ᵀ + R
+(the standard form, about ŷ, from which the innovation is measured) or, when Wc₀ < 0, the central form
+Σ Wᵢ (y_j − y₀)(·)ᵀ + max(β − α², 0)(ŷ − y₀)(·)ᵀ + R, positive definite by construction (pitfall 19),
+P_ξy = Σ Wᵢ ξ_j (y_j − ŷ)ᵀ (ξ₀ = 0), K = P_ξy S⁻¹ (Cholesky solve), x̂ ← x̂ ⊞ K(z − ŷ),
 P ← P − K S Kᵀ (symmetrised). Models: the ESKF's own (estimator/models/, through
 eskf_manifold.eskf_model: h(x) = −(0 − h(x))), so lever arm and bias states are handled alike.
 """
@@ -34,6 +39,15 @@ from estimator.core.params import PRM_GNSS_BIAS_TAU, PRM_GRAVITY
 from estimator.core.so3 import quat_exp_s, quat_mul_s, quat_rot_s
 from estimator.core.update import cholesky_inplace, cholesky_solve
 from estimator.eskf.manifold import BLOCK_NDX, eskf_model, eskf_plus
+
+# the point-set vector ``sp`` (float64, built by ukf.point_params from estimator/reference/sigma_points.py)
+SP_NL = 0        # n + λ: spread √(n + λ), weights Wᵢ = 1 / (2(n + λ)), i = 1..2n
+SP_WM0 = 1       # the centre's mean weight Wm₀ (0 for the cubature rule and for α = 1, κ = 0)
+SP_WC0 = 2       # the centre's covariance weight Wc₀ (standard form)
+SP_KPRED = 3     # the ξ̄ ξ̄ᵀ coefficient of the prediction (the central form: max(β − α², 0); see ukf.py)
+SP_KUPD = 4      # the e eᵀ coefficient of the update's central form: max(β − α², 0)
+SP_CENTRAL = 5   # 1.0: the update's S in the central form (Wc₀ < 0); 0.0: the standard form
+SP_LEN = 6
 
 
 @njit(cache=True)
@@ -110,8 +124,9 @@ def _sigma_factor(P, L):
 
 
 @njit(cache=True)
-def ukfm_predict(x, P, lay, prm, alpha, qd, g0, g1, g2, a0, a1, a2, dt, L, Xs, Xi, xc):
-    """One propagation over dt. qd (n): the diagonal of Q_d. Work: L (n×n), Xs (nx), Xi (2n×n), xc (nx).
+def ukfm_predict(x, P, lay, prm, sp, qd, g0, g1, g2, a0, a1, a2, dt, L, Xs, Xi, xc, xibar):
+    """One propagation over dt. sp: the point set (``SP_*``, ukf.point_params); qd (n): the diagonal
+    of Q_d. Work: L (n×n), Xs (nx), Xi (2n×n), xc (nx), xibar (n).
 
     Returns False (state untouched) if P is not positive definite.
     """
@@ -119,8 +134,8 @@ def ukfm_predict(x, P, lay, prm, alpha, qd, g0, g1, g2, a0, a1, a2, dt, L, Xs, X
     dtp = P.dtype.type
     if not _sigma_factor(P, L):
         return False
-    alpha = dtp(alpha)
-    s = alpha * np.sqrt(dtp(n))
+    nl = dtp(sp[SP_NL])
+    s = np.sqrt(nl)
     for i in range(x.shape[0]):
         xc[i] = x[i]
     _propagate(xc, lay, prm, g0, g1, g2, a0, a1, a2, dt)
@@ -130,13 +145,22 @@ def ukfm_predict(x, P, lay, prm, alpha, qd, g0, g1, g2, a0, a1, a2, dt, L, Xs, X
             eskf_plus(x, col, s if sgn == 0 else -s, lay, Xs)
             _propagate(Xs, lay, prm, g0, g1, g2, a0, a1, a2, dt)
             _local(Xs, xc, lay, Xi[2 * j + sgn])
-    w = dtp(1.0) / (dtp(2 * n) * alpha * alpha)
+    w = dtp(1.0) / (dtp(2.0) * nl)
+    kb = dtp(sp[SP_KPRED])
+    if kb != dtp(0.0):                   # ξ̄ = Σ Wᵢ ξᵢ (the centre's ξ₀ = 0)
+        for a in range(n):
+            acc = dtp(0.0)
+            for k in range(2 * n):
+                acc += Xi[k, a]
+            xibar[a] = acc * w
     for a in range(n):
         for b in range(a, n):
             acc = dtp(0.0)
             for k in range(2 * n):
                 acc += Xi[k, a] * Xi[k, b]
             acc *= w
+            if kb != dtp(0.0):
+                acc += kb * xibar[a] * xibar[b]
             if a == b:
                 acc += qd[a]
             P[a, b] = acc
@@ -147,11 +171,12 @@ def ukfm_predict(x, P, lay, prm, alpha, qd, g0, g1, g2, a0, a1, a2, dt, L, Xs, X
 
 
 @njit(cache=True)
-def ukfm_update(x, P, lay, prm, alpha, kind, z, r, L, Xs, Ys, Xi, yhat, S, Pxy, u, dxi, xc, mw, Hw, yw, Hc, hcols,
-                Rw):
-    """Fuse one measurement (z, diagonal variances r; kind a MEAS_* index).
+def ukfm_update(x, P, lay, prm, sp, kind, z, r, L, Xs, Ys, Xi, yhat, S, Pxy, u, dxi, xc, mw, Hw, yw, Hc, hcols,
+                Rw, y0):
+    """Fuse one measurement (z, diagonal variances r; kind a MEAS_* index); sp the point set (``SP_*``).
 
-    Work: Ys (2n×3), yhat, u, mw, yw (3), S (3×3), Pxy (n×3), dxi (n), Hw (3×n), Hc (≥3×≥9), hcols, Rw (3×3).
+    Work: Ys (2n×3), yhat, u, mw, yw, y0 (3), S (3×3), Pxy (n×3), dxi (n), Hw (3×n), Hc (≥3×≥9), hcols,
+    Rw (3×3).
 
     Returns False (state untouched) if P or S is not positive definite.
     """
@@ -159,9 +184,10 @@ def ukfm_update(x, P, lay, prm, alpha, kind, z, r, L, Xs, Ys, Xi, yhat, S, Pxy, 
     dtp = P.dtype.type
     if not _sigma_factor(P, L):
         return False
-    alpha = dtp(alpha)
-    s = alpha * np.sqrt(dtp(n))
-    m = _measure(x, lay, prm, kind, yhat, mw, Hw, yw, Hc, hcols, Rw)
+    nl = dtp(sp[SP_NL])
+    s = np.sqrt(nl)
+    wm0 = dtp(sp[SP_WM0])
+    m = _measure(x, lay, prm, kind, y0, mw, Hw, yw, Hc, hcols, Rw)      # the centre's y₀ = h(x̂)
     for i in range(m):
         yhat[i] = dtp(0.0)
     for j in range(n):
@@ -174,15 +200,30 @@ def ukfm_update(x, P, lay, prm, alpha, kind, z, r, L, Xs, Ys, Xi, yhat, S, Pxy, 
             _measure(Xs, lay, prm, kind, Ys[k], mw, Hw, yw, Hc, hcols, Rw)
             for i in range(m):
                 yhat[i] += Ys[k, i]
+    d = dtp(2.0) * nl
     for i in range(m):
-        yhat[i] /= dtp(2 * n)
-    w = dtp(1.0) / (dtp(2 * n) * alpha * alpha)
+        yhat[i] /= d
+        if wm0 != dtp(0.0):
+            yhat[i] += wm0 * y0[i]
+    w = dtp(1.0) / d
+    central = sp[SP_CENTRAL] != 0.0
+    c0 = dtp(sp[SP_KUPD]) if central else dtp(sp[SP_WC0])
     for a in range(m):
         for b in range(m):
             acc = dtp(0.0)
-            for k in range(2 * n):
-                acc += (Ys[k, a] - yhat[a]) * (Ys[k, b] - yhat[b])
-            S[a, b] = acc * w + (r[a] if a == b else dtp(0.0))
+            if central:                  # about y₀ (the central form): Σ Wᵢ (yᵢ − y₀)(·)ᵀ + k⁺ e eᵀ
+                for k in range(2 * n):
+                    acc += (Ys[k, a] - y0[a]) * (Ys[k, b] - y0[b])
+                acc *= w
+                if c0 != dtp(0.0):
+                    acc += c0 * (yhat[a] - y0[a]) * (yhat[b] - y0[b])
+            else:                        # about ŷ (the standard form), the centre weighted by Wc₀
+                for k in range(2 * n):
+                    acc += (Ys[k, a] - yhat[a]) * (Ys[k, b] - yhat[b])
+                acc *= w
+                if c0 != dtp(0.0):
+                    acc += c0 * (y0[a] - yhat[a]) * (y0[b] - yhat[b])
+            S[a, b] = acc + (r[a] if a == b else dtp(0.0))
     for a in range(n):
         for b in range(m):
             acc = dtp(0.0)
