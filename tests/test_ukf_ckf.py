@@ -130,18 +130,25 @@ def _pd(P) -> bool:
     return bool(np.all(np.linalg.eigvalsh(0.5 * (P + P.T)) > 0.0))
 
 
-NEG = {"points": "ut", "alpha": 1.0, "beta": 0.0, "kappa": -12.0}   # n = 15: λ = −12, Wm₀ = Wc₀ = −4
+NEG = {"points": "ut", "alpha": 1.0, "beta": 0.0, "kappa": -13.0}   # n = 15: λ = −13, Wm₀ = Wc₀ = −6.5
 
 
 def test_negative_central_weight_keeps_P_positive_definite_where_the_plain_form_loses_it():
-    ps = merwe_points(15, 1.0, 0.0, -12.0)
+    ps = merwe_points(15, 1.0, 0.0, -13.0)
     assert ps.Wc[0] < 0.0
     # a magnetometer fix with a near-exact R under a 1 rad attitude uncertainty: far from linear
-    plain, _, P_pre, ok_plain = _update_once(NEG, form="plain", att_sigma=(1.0, 1.0, 1.5), var=(1e-8,) * 3)
-    auto, _, _, ok_auto = _update_once(NEG, form="auto", att_sigma=(1.0, 1.0, 1.5), var=(1e-8,) * 3)
+    R = np.diag([1e-8] * 3)
+    plain, _, P_pre, ok_plain = _update_once(NEG, form="plain", att_sigma=(1.0, 1.0, 1.5), var=np.diag(R))
+    auto, _, _, ok_auto = _update_once(NEG, form="auto", att_sigma=(1.0, 1.0, 1.5), var=np.diag(R))
     assert _pd(P_pre)
-    # the plain form: S (about ŷ, with Wc₀ < 0) is not positive definite, the update fails or P is lost
-    assert not ok_plain or not _pd(plain.P)
+    # the same transformed points through the reference: the standard form's S is indefinite, the central PD
+    Y = np.concatenate([auto.y0[None, :], auto.Ys[0::2], auto.Ys[1::2]])
+    S_std = unscented_transform(ps, Y, R, central_form=False)[1]
+    S_cen = unscented_transform(ps, Y, R, central_form=True)[1]
+    print(f"\nS eigenvalues: standard {np.linalg.eigvalsh(S_std)}, central {np.linalg.eigvalsh(S_cen)}")
+    assert not _pd(S_std) and _pd(S_cen)
+    # the plain form (S about ŷ with Wc₀ < 0) is refused (S not positive definite); the central form fuses
+    assert not ok_plain
     assert ok_auto and _pd(auto.P) and np.all(np.isfinite(auto.x))
     # and over a sequence of predictions and fusions the central form stays positive definite
     u = Ukfm(EskfConfig(), layout="eskf15", **NEG)
@@ -152,7 +159,8 @@ def test_negative_central_weight_keeps_P_positive_definite_where_the_plain_form_
 
 def test_plain_prediction_loses_positive_definiteness_with_beta_below_alpha_squared():
     """The prediction's ξ̄ ξ̄ᵀ term with β − α² < 0 (the plain form) against the central form's drop."""
-    kw = {"points": "ut", "alpha": 1.0, "beta": -3.0, "kappa": 0.0}      # k = β − α² = −4
+    kw = {"points": "ut", "alpha": 1.0, "beta": -3.0, "kappa": -10.0}    # n = 15: Wm₀ = −2, Wc₀ = −5, β − α² = −4
+    assert merwe_points(15, **{k: kw[k] for k in ("alpha", "beta", "kappa")}).Wc[0] < 0.0
     res = {}
     for form in ("plain", "auto"):
         u = Ukfm(EskfConfig(), layout="eskf15", form=form, **kw)
