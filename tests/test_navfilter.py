@@ -38,7 +38,8 @@ P0 = np.array([1.0, 2.0, -50.0])
 V0 = np.array([3.0, -1.0, 0.5])
 # what a navigation filter has: hard iron, GNSS Gauss-Markov bias
 HAS = {"eskf": (True, True, True), "eskf15": (True, False, False), "iekf": (True, True, True),
-       "inekf": (True, True, True), "mekf": (False, False, False), "ukfm": (True, True, True)}
+       "inekf": (True, True, True), "mekf": (False, False, False), "ukfm": (True, True, True),
+       "ukf": (True, True, True), "ckf": (True, True, True)}
 
 
 def _static_imu():

@@ -147,8 +147,11 @@ def test_cli_filter_all_writes_one_compare_per_filter_and_the_table(tmp_path):
     out = tmp_path / "all"
     assert main(["replay", str(CUBE), "--filter", "all", "--out", str(out), "--quiet"]) == 0
     rows = [ln for ln in (out / "compare.md").read_text().splitlines() if ln.startswith("| ") and "---" not in ln]
-    assert [r.split("|")[1].strip() for r in rows[1:]] == sorted(FILTERS)
-    for f in FILTERS:
+    from firmware_sim.estimator_task import FILTER_ALIASES
+
+    ran = sorted(set(FILTERS) - set(FILTER_ALIASES))          # an alias (ukfm = ukf) is not replayed twice
+    assert [r.split("|")[1].strip() for r in rows[1:]] == ran and "ukfm" not in ran and "ukf" in ran
+    for f in ran:
         c = json.loads((out / f / "compare.json").read_text())
         assert c["filter"] == f and c["reference"] == "ekf2" and isinstance(c["roll_rms_deg"], float)
 

@@ -123,13 +123,13 @@ def cmd_replay(args) -> int:
 
 
 def _cmd_replay(args, ctrl_c) -> int:
-    from firmware_sim.estimator_task import FILTERS
+    from firmware_sim.estimator_task import FILTER_ALIASES, FILTERS
     from tools.run_cli import _mavlink_url
 
     url = _mavlink_url(args.mavlink_out)
     log, ekf2, ours = _load(args)
     stem = Path(args.log).stem
-    filters = sorted(FILTERS) if args.filter == "all" else [args.filter]
+    filters = sorted(set(FILTERS) - set(FILTER_ALIASES)) if args.filter == "all" else [args.filter]
     out = Path(args.out) if args.out else Path("runs") / f"replay-{stem}-{args.filter}"
     if not args.quiet:
         print(f"kfsitl replay: {Path(args.log).name}, IMU {log.imu.source} at {log.imu.rate_hz():.0f} Hz, "
