@@ -20,7 +20,7 @@ from estimator.eskf.filter import EskfConfig
 from estimator.reference.sigma_points import cubature_points, merwe_points, sigma_points, unscented_transform
 from estimator.smoothing.consistency import chi2_bounds
 from estimator.ukfm import kernels as K
-from estimator.ukfm.ukf import Ukfm, point_params
+from estimator.ukfm.ukf import Ukfm
 
 MAG = np.array([0.21, 0.01, 0.42])          # the measurement sequences' field (gauss, NED)
 
@@ -78,9 +78,9 @@ def test_ckf_equals_the_ukf_with_alpha_1_beta_0_kappa_0(layout):
         u = Ukfm(EskfConfig(), layout=layout, **kw)
         _start(u)
         runs[key] = _sequence(u)
-    dx = max(np.max(np.abs(a[0] - b[0])) for a, b in zip(runs["ckf"], runs["ukf100"]))
-    dP = max(np.max(np.abs(a[1] - b[1])) / np.max(np.abs(a[1])) for a, b in zip(runs["ckf"], runs["ukf100"]))
-    dP2 = max(np.max(np.abs(a[1] - b[1])) / np.max(np.abs(a[1])) for a, b in zip(runs["ckf"], runs["ukf"]))
+    dx = max(np.max(np.abs(a[0] - b[0])) for a, b in zip(runs["ckf"], runs["ukf100"], strict=True))
+    dP = max(np.max(np.abs(a[1] - b[1])) / np.max(np.abs(a[1])) for a, b in zip(runs["ckf"], runs["ukf100"], strict=True))
+    dP2 = max(np.max(np.abs(a[1] - b[1])) / np.max(np.abs(a[1])) for a, b in zip(runs["ckf"], runs["ukf"], strict=True))
     print(f"\n{layout}: CKF vs UKF(1,0,0): max |Δx| {dx:.2e}, max |ΔP|/|P| {dP:.2e}; "
           f"vs UKF(1,2,0): {dP2:.2e}")
     assert dx < 1e-12 and dP < 1e-12
@@ -153,7 +153,7 @@ def test_negative_central_weight_keeps_P_positive_definite_where_the_plain_form_
     # and over a sequence of predictions and fusions the central form stays positive definite
     u = Ukfm(EskfConfig(), layout="eskf15", **NEG)
     _start(u, (1.0, 1.0, 1.5))
-    for x, P in _sequence(u, steps=40):
+    for _x, P in _sequence(u, steps=40):
         assert _pd(P)
 
 
