@@ -78,9 +78,11 @@ def test_ckf_equals_the_ukf_with_alpha_1_beta_0_kappa_0(layout):
         u = Ukfm(EskfConfig(), layout=layout, **kw)
         _start(u)
         runs[key] = _sequence(u)
-    dx = max(np.max(np.abs(a[0] - b[0])) for a, b in zip(runs["ckf"], runs["ukf100"], strict=True))
-    dP = max(np.max(np.abs(a[1] - b[1])) / np.max(np.abs(a[1])) for a, b in zip(runs["ckf"], runs["ukf100"], strict=True))
-    dP2 = max(np.max(np.abs(a[1] - b[1])) / np.max(np.abs(a[1])) for a, b in zip(runs["ckf"], runs["ukf"], strict=True))
+    def worst(other, i, rel):
+        return max(np.max(np.abs(a[i] - b[i])) / (np.max(np.abs(a[i])) if rel else 1.0)
+                   for a, b in zip(runs["ckf"], runs[other], strict=True))
+
+    dx, dP, dP2 = worst("ukf100", 0, False), worst("ukf100", 1, True), worst("ukf", 1, True)
     print(f"\n{layout}: CKF vs UKF(1,0,0): max |Δx| {dx:.2e}, max |ΔP|/|P| {dP:.2e}; "
           f"vs UKF(1,2,0): {dP2:.2e}")
     assert dx < 1e-12 and dP < 1e-12
