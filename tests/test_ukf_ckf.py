@@ -173,6 +173,22 @@ def test_plain_prediction_loses_positive_definiteness_with_beta_below_alpha_squa
     assert not _pd(res["plain"][1])
 
 
+def test_the_default_alpha_keeps_float32_where_a_small_alpha_loses_it():
+    """α = 1 (Wm₀ = 0) against UKF-M's α = 10⁻³ (Wm₀ ≈ −10⁶): one GNSS position fusion, float32 vs float64."""
+    err = {}
+    for alpha in (1.0, 1e-3):
+        r = {}
+        for dt in (np.float64, np.float32):
+            u = Ukfm(EskfConfig(), layout="eskf15", dtype=dt, points="ut", alpha=alpha)
+            _start(u)
+            assert u.fuse("gnss_pos", np.array([3.5, -2.0, -49.0]), np.full(3, 1.0))
+            r[dt] = (u.yhat.astype(float), u.x.astype(float))
+        err[alpha] = [np.abs(r[np.float32][i] - r[np.float64][i]).max() for i in (0, 1)]
+    print(f"\nfloat32 − float64 after one fusion, max |Δŷ|, |Δx|: α = 1 {err[1.0]}, α = 1e-3 {err[1e-3]}")
+    assert err[1.0][0] < 1e-4 and err[1.0][1] < 1e-4
+    assert err[1e-3][0] > 0.1 and err[1e-3][1] > 0.1        # metres: the cancellation of Wm₀ y₀ + Σ Wᵢ yᵢ
+
+
 # ------------------------------------------------------------------------------------------- cruise
 def _cruise(filt):
     from hil.run import RunConfig, run
