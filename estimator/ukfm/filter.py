@@ -17,8 +17,8 @@ Alignment is the ESKF's (align.py): the same initial state and correlated initia
 NaN/Inf or out-of-range IMU samples and samples with a bad ``dt`` are rejected and counted;
 non-finite measurements are rejected and counted, and never touch the state.
 
-The UKF costs ~50 µs per prediction and ~40 µs per update (22 states), about 100 times the
-ESKF's: this filter is a reference peer, not a flight filter.
+The UKF costs ~17 µs per prediction and ~20 µs per update (22 states, float64; the UT and the cubature
+rule alike), about 100 times the ESKF's: this filter is a reference peer, not a flight filter.
 """
 
 from __future__ import annotations
