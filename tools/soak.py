@@ -403,8 +403,3 @@ def _soak_in_child(args, dtype: str) -> dict:
             raise RuntimeError(f"the {dtype} soak exited with {p.returncode} and no figures")
         return json.loads(out.read_text())["runs"][0]
 
-
-if __name__ == "__main__":       # python -m tools.soak: the same as kfsitl soak
-    from tools.cli import main
-
-    sys.exit(main(["soak", *sys.argv[1:]]))
