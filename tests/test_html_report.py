@@ -53,6 +53,24 @@ def replay_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
+def replay_set_dir(tmp_path_factory) -> Path:
+    """``kfsitl replay --filter all`` of the log's first 15 s: every filter into OUT/<filter>/, OUT/compare.md and
+    OUT/report.html. Its CPU cost (children's user + system time) is printed."""
+    import resource
+
+    if not REPLAY_LOG.is_file():
+        pytest.skip(f"shared PX4 log not present: {REPLAY_LOG}")
+    out = tmp_path_factory.mktemp("html-replay-set")
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    r = kfsitl("replay", str(REPLAY_LOG), "--to", "15", "--filter", "all", "--out", str(out), "--quiet")
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    print(f"replay --filter all --to 15: {after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime:.1f} "
+          f"CPU s")
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
 def campaign_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("html-campaign")
     r = kfsitl("campaign", "--scenarios", "cruise", "--filters", "eskf,mekf", "--seeds", "1-2", "--duration", "6",
@@ -309,6 +327,98 @@ def test_replay_page_in_a_browser_overlays_ekf2(browser, replay_dir, tmp_path):
     # the EKF2 overlay is the log's own estimate: its file holds finite attitude on most scored rows
     e = np.genfromtxt(replay_dir / "ekf2.csv", delimiter=",", names=True)
     assert np.isfinite(e["roll_deg"]).mean() > 0.9
+
+
+# ---------------------------------------------------------------- replay --filter all
+SET_FIGURES = {"fig-attitude-error", "fig-position-error", "fig-rms", "fig-nis-set"}
+SET_SCORES = ("roll_rms_deg", "pitch_rms_deg", "yaw_rms_deg", "position_horizontal_rms_m", "samples")
+
+
+def shown_in_files(browser) -> dict:
+    """{(data-file, data-path): the cell's text} of the open page (a replay set: one compare.json per filter)."""
+    cells = browser.execute_script("return Array.from(document.querySelectorAll('[data-path]')).map(e => "
+                                   "[e.dataset.file || '', e.dataset.path, e.innerText.trim()])")
+    return {(f, p): t for f, p, t in cells}
+
+
+def set_filters() -> list:
+    from firmware_sim.estimator_task import FILTERS
+
+    return sorted(FILTERS)
+
+
+def test_replay_set_page_in_a_browser(browser, replay_set_dir, tmp_path):
+    d = replay_set_dir
+    filters = set_filters()
+    docs = {f: json.loads((d / f / "compare.json").read_text()) for f in filters}
+    page = d / "report.html"
+    assert page.is_file(), "replay --filter all wrote no OUT/report.html"
+    src = check_source(page.read_text())
+    widths = load(browser, page, tmp_path / "replay-set.png")
+    assert set(widths) == SET_FIGURES and len(src.imgs) == len(SET_FIGURES), sorted(widths)
+    assert all(w and w > 0 for w in widths.values()), widths
+    assert browser.execute_script("return document.body.dataset.kind") == "replay-set"
+    # every number is its file's value at its path; the file is one of the filters' compare.json
+    cells = shown_in_files(browser)
+    for (file, path), txt in cells.items():
+        assert file in {f"{f}/compare.json" for f in filters}, file
+        assert txt == fmt(at(docs[file.split("/")[0]], path)), (file, path, txt)
+    for f, c in docs.items():
+        want = [*SET_SCORES, *(f"sensors.{s}.nis_mean" for s in c["sensors"])]
+        assert not [p for p in want if (f"{f}/compare.json", p) not in cells], f
+    assert "ekf2_vs_reference" in docs["eskf"]              # ground truth with EKF2 beside it: EKF2's row once
+    ekf2 = [k for k in cells if k[1].startswith("ekf2_vs_reference.")]
+    assert sorted(p for _, p in ekf2) == sorted(f"ekf2_vs_reference.{k}" for k in SET_SCORES)
+    # the side-by-side table: one row per filter then EKF2; its verdicts are those of compare.json's bounds
+    rows = table_rows(browser, "summary-set")
+    assert [r[0] for r in rows] == filters + ["EKF2 (onboard)"]
+    head = browser.execute_script("return Array.from(document.querySelectorAll('#summary-set th')).map(h => "
+                                  "h.innerText.trim())")
+    for r in rows[:-1]:
+        for s, v in docs[r[0]]["sensors"].items():
+            lo, hi = v["nis_bounds_95"]
+            want = "inside" if lo <= v["nis_mean"] <= hi else ("below the bounds" if v["nis_mean"] < lo
+                                                                  else "above the bounds")
+            assert r[head.index(f"{s} verdict")] == want, (r[0], s)
+    assert check_verdicts(browser, "summary-nis", 2, 3, 4) == sum(len(c["sensors"]) for c in docs.values())
+    # compare.md (3 decimals) says the same as the page
+    md = {ln.split("|")[1].strip(): ln.split("|")[3:8] for ln in (d / "compare.md").read_text().splitlines()
+          if ln.startswith("| ") and not ln.startswith("| filter")}
+    for f, c in docs.items():
+        for cell, key in zip(md[f], SET_SCORES, strict=True):
+            assert float(cell) == pytest.approx(c[key], abs=6e-4), (f, key)
+    # one relative link per filter, each to that filter's own page, which exists
+    links = browser.execute_script("return Array.from(document.querySelectorAll('a[href]')).map(a => "
+                                   "[a.getAttribute('href'), a.innerText.trim()])")
+    pages = [(h, t) for h, t in links if not h.startswith("#")]
+    assert sorted(pages) == sorted((f"{f}/report.html", f) for f in filters), pages
+    for h, _ in pages:
+        assert (d / h).resolve().is_file() and (d / h).resolve().parent.parent == d.resolve(), h
+
+
+def test_kfsitl_report_on_a_copied_replay_set_gives_the_same_numbers(browser, replay_set_dir, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(replay_set_dir, copy)
+    (copy / "report.html").unlink(missing_ok=True)
+    r = kfsitl("report", str(copy))
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.startswith(f"kfsitl report: replay-set page {copy / 'report.html'}")
+    cells = {}
+    for d, name in ((replay_set_dir, "orig"), (copy, "copy")):
+        widths = load(browser, d / "report.html", tmp_path / f"set-{name}.png")
+        assert set(widths) == SET_FIGURES and all(w > 0 for w in widths.values())
+        cells[name] = shown_in_files(browser)
+    assert cells["orig"] == cells["copy"]
+    assert len(cells["copy"]) >= len(set_filters()) * (len(SET_SCORES) + 1) + len(SET_SCORES)
+
+
+def test_replay_set_dir_without_a_filter_is_one_error_line(tmp_path, capsys):
+    (tmp_path / "compare.md").write_text("| filter | reference |\n|---|---|\n| eskf | groundtruth |\n")
+    assert "looks like a replay set (compare.md) but has no <filter>/compare.json" in _report_in_process(capsys,
+                                                                                                      tmp_path)
+    (tmp_path / "eskf").mkdir()
+    (tmp_path / "eskf" / "compare.json").write_text("{}")
+    assert "of the replay set has no estimate.csv, reference.csv" in _report_in_process(capsys, tmp_path)
 
 
 # ---------------------------------------------------------------- campaign

@@ -3,7 +3,10 @@
 A cell shown from a file's JSON (report.json, compare.json, campaign.json) has ``data-path`` = its dotted
 path in that file (list items by index: ``groups.0.rmse.roll.median``) and the page's ``data-source``
 names the file; the browser test reads every such cell back and compares it with the file. A number the
-page computes (χ² bounds from a dof and a count) has ``data-derived`` saying how, and no path.
+page computes (χ² bounds from a dof and a count) has ``data-derived`` saying how, and no path. A page
+built from several files (a replay set: one compare.json per filter) also gives each cell ``data-file``,
+the file's path relative to the page (``eskf/compare.json``), which overrides the page's ``data-source``.
+A cell may link to another page of the directory (``href``, relative, never a URL).
 
 Numbers are shown with :func:`fmt`: integers as they are, floats with 6 significant digits (``{:.6g}``),
 None as ``n/a``, booleans as ``yes`` / ``no``.
@@ -23,6 +26,8 @@ class Cell:
     path: str | None = None        # dotted JSON path of the shown value
     derived: str | None = None     # how a computed value was computed
     cls: str | None = None         # "ok" | "bad" | "num"
+    file: str | None = None        # the file ``path`` is in, relative to the page (default: data-source)
+    href: str | None = None        # a relative link (another page of the directory)
 
 
 def fmt(v) -> str:
@@ -50,12 +55,13 @@ def lookup(doc, path: str):
     return cur
 
 
-def num(doc, path: str) -> Cell:
-    """The cell of ``doc``'s value at ``path`` (``n/a`` without a path when the key is absent)."""
+def num(doc, path: str, file: str | None = None) -> Cell:
+    """The cell of ``doc``'s value at ``path`` (``n/a`` without a path when the key is absent); ``file``
+    names ``doc``'s file when it is not the page's data-source."""
     v = lookup(doc, path)
     if v is MISSING:
         return Cell("n/a")
-    return Cell(fmt(v), path=path, cls="num")
+    return Cell(fmt(v), path=path, cls="num", file=file)
 
 
 def text(s) -> Cell:

@@ -2,6 +2,7 @@
 
 ``write_run_report(DIR)``, ``write_replay_report(DIR)`` and ``write_campaign_report(DIR)`` read what
 ``kfsitl run``, ``kfsitl replay`` and ``kfsitl campaign`` wrote into DIR and write DIR/report.html;
+``write_replay_set_report(DIR)`` the page of ``kfsitl replay --filter all``'s OUT (its filters side by side);
 ``report_dir(DIR)`` (``kfsitl report DIR``) tells which kind DIR is from its files and does the same, so
 the page written at the end of a command and the one regenerated later are the same code on the same
 files. The page (tools/templates/report.html.j2, Jinja2, autoescaped) embeds every figure as a
@@ -11,6 +12,7 @@ Which files make which kind (the first that matches):
     campaign   campaign.json (and runs.parquet, series/)
     run        report.json (and estimate.csv, truth.csv; nees.csv, timing.json, innovations.csv if written)
     replay     compare.json (and estimate.csv, reference.csv; ekf2.csv, innovations.csv if written)
+    replay-set compare.md and at least one <filter>/compare.json (each <filter>/ a replay directory)
 """
 
 from __future__ import annotations
@@ -26,10 +28,13 @@ KIND_FILES = (("campaign", "campaign.json"), ("run", "report.json"), ("replay", 
 NEEDED = {"run": ("report.json", "estimate.csv", "truth.csv"),
           "replay": ("compare.json", "estimate.csv", "reference.csv"),
           "campaign": ("campaign.json", "runs.parquet")}
+SET_TABLE = "compare.md"
+SET_NEEDED = ("compare.json", "estimate.csv", "reference.csv")      # in each <filter>/ of a replay set
 
 
 def kind_of(out_dir: Path) -> str:
-    """``run`` | ``replay`` | ``campaign`` from the files in ``out_dir``; ReportInputError when none fits."""
+    """``run`` | ``replay`` | ``campaign`` | ``replay-set`` from the files in ``out_dir``; ReportInputError when
+    none fits."""
     d = Path(out_dir)
     if not d.exists():
         raise ReportInputError(f"report: no such directory {str(d)!r}")
@@ -42,8 +47,24 @@ def kind_of(out_dir: Path) -> str:
                 raise ReportInputError(f"report: {str(d)!r} looks like a {kind} directory ({marker}) but has no "
                                        f"{', '.join(missing)}")
             return kind
+    if (d / SET_TABLE).is_file():
+        return _replay_set(d)
     raise ReportInputError(f"report: {str(d)!r} is not a kfsitl run, replay or campaign directory (no report.json, "
-                           f"compare.json or campaign.json)")
+                           f"compare.json, campaign.json or compare.md)")
+
+
+def _replay_set(d: Path) -> str:
+    from tools.html_pages_replay_set import set_members
+
+    members = set_members(d)
+    if not members:
+        raise ReportInputError(f"report: {str(d)!r} looks like a replay set ({SET_TABLE}) but has no "
+                               f"<filter>/compare.json")
+    for f in members:
+        missing = [n for n in SET_NEEDED if not (d / f / n).is_file()]
+        if missing:
+            raise ReportInputError(f"report: {str(d / f)!r} of the replay set has no {', '.join(missing)}")
+    return "replay-set"
 
 
 def _version() -> str:
@@ -99,10 +120,17 @@ def write_campaign_report(out_dir: Path) -> Path:
     return _write(out_dir, _quiet_warnings(campaign_context, Path(out_dir)))
 
 
-WRITERS = {"run": write_run_report, "replay": write_replay_report, "campaign": write_campaign_report}
+def write_replay_set_report(out_dir: Path) -> Path:
+    from tools.html_pages_replay_set import replay_set_context
+
+    return _write(out_dir, _quiet_warnings(replay_set_context, Path(out_dir)))
+
+
+WRITERS = {"run": write_run_report, "replay": write_replay_report, "campaign": write_campaign_report,
+           "replay-set": write_replay_set_report}
 
 
 def report_dir(out_dir: Path) -> tuple[str, Path]:
-    """(kind, path of the report.html written) for a run, replay or campaign directory."""
+    """(kind, path of the report.html written) for a run, replay, campaign or replay-set directory."""
     kind = kind_of(out_dir)
     return kind, WRITERS[kind](Path(out_dir))

@@ -3,7 +3,7 @@
 Flags, checks and the console summary; the work is in the ``replay`` package. Everything that can fail on
 the user's input (the log, ``--params``, the window, the URL, the out dir) is checked before the out dir is
 touched and raises UsageError (exit 2, one line). ``--filter all`` replays every filter into
-``OUT/<filter>/`` and writes ``OUT/compare.md`` side by side.
+``OUT/<filter>/`` and writes ``OUT/compare.md`` and ``OUT/report.html`` side by side.
 """
 
 from __future__ import annotations
@@ -145,8 +145,12 @@ def _cmd_replay(args, ctrl_c) -> int:
         from replay.outputs import TABLE_FILE, write_table
 
         text = write_table(compares, out / TABLE_FILE)
+        from tools.html_report import write_replay_set_report
+
+        page = write_replay_set_report(out)     # the filters side by side, from OUT's files (as `kfsitl report OUT`)
         if not args.quiet:
             sys.stdout.write(text)
+            print(f"  report: {page}")
     if not args.quiet:
         print(f"  done in {time.time() - t0:.1f} s")
     if ctrl_c.stopped:
