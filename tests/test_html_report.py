@@ -364,7 +364,7 @@ def test_replay_set_page_in_a_browser(browser, replay_set_dir, tmp_path):
         assert file in {f"{f}/compare.json" for f in filters}, file
         assert txt == fmt(at(docs[file.split("/")[0]], path)), (file, path, txt)
     for f, c in docs.items():
-        want = [*SET_SCORES, *(f"sensors.{s}.nis_mean" for s in c["sensors"])]
+        want = [*(k for k in SET_SCORES if k in c), *(f"sensors.{s}.nis_mean" for s in c["sensors"])]
         assert not [p for p in want if (f"{f}/compare.json", p) not in cells], f
     assert "ekf2_vs_reference" in docs["eskf"]              # ground truth with EKF2 beside it: EKF2's row once
     ekf2 = [k for k in cells if k[1].startswith("ekf2_vs_reference.")]
@@ -372,6 +372,7 @@ def test_replay_set_page_in_a_browser(browser, replay_set_dir, tmp_path):
     # the side-by-side table: one row per filter then EKF2; its verdicts are those of compare.json's bounds
     rows = table_rows(browser, "summary-set")
     assert [r[0] for r in rows] == filters + ["EKF2 (onboard)"]
+    assert rows[filters.index("mekf")][2 + SET_SCORES.index("position_horizontal_rms_m")] == "n/a"   # no position
     head = browser.execute_script("return Array.from(document.querySelectorAll('#summary-set th')).map(h => "
                                   "h.innerText.trim())")
     for r in rows[:-1]:
@@ -386,7 +387,10 @@ def test_replay_set_page_in_a_browser(browser, replay_set_dir, tmp_path):
           if ln.startswith("| ") and not ln.startswith("| filter")}
     for f, c in docs.items():
         for cell, key in zip(md[f], SET_SCORES, strict=True):
-            assert float(cell) == pytest.approx(c[key], abs=6e-4), (f, key)
+            if c.get(key) is None:                            # a filter without position (the MEKF AHRS)
+                assert cell.strip() == "–", (f, key)
+            else:
+                assert float(cell) == pytest.approx(c[key], abs=6e-4), (f, key)
     # one relative link per filter, each to that filter's own page, which exists
     links = browser.execute_script("return Array.from(document.querySelectorAll('a[href]')).map(a => "
                                    "[a.getAttribute('href'), a.innerText.trim()])")

@@ -169,7 +169,7 @@ def nis_set_figure(docs: dict):
     if not sensors:
         return None
     fig, ax = plt().subplots(figsize=(9, 0.6 * len(sensors) + 1.8))
-    n = len(docs)
+    n, labelled = len(docs), set()
     for j, s in enumerate(sensors):
         for i, (f, c) in enumerate(docs.items()):
             v = (c.get("sensors") or {}).get(s) or {}
@@ -180,7 +180,8 @@ def nis_set_figure(docs: dict):
             if b[0] is not None and b[1] is not None:
                 ax.plot([b[0] / dof, b[1] / dof], [yy, yy], color="C2", lw=3, alpha=0.4,
                         label="95 % bounds" if (i, j) == (0, 0) else None)
-            ax.plot(v["nis_mean"] / dof, yy, "o", ms=4, color=f"C{i}", label=f if j == 0 else None)
+            ax.plot(v["nis_mean"] / dof, yy, "o", ms=4, color=f"C{i}", label=None if f in labelled else f)
+            labelled.add(f)
     ax.set_yticks(np.arange(len(sensors)), sensors)
     ax.invert_yaxis()
     ax.set_xscale("log")
@@ -215,8 +216,9 @@ def replay_set_context(d: Path) -> dict:
     if missing:
         absent.append(f"no {PAGE} in {', '.join(missing)}: `kfsitl report {d}/<filter>` writes it")
     log = docs[filters[0]].get("log")
-    files = [TABLE] + [f"{f}/{n}" for f in filters for n in (COMPARE, "estimate.csv", "reference.csv", "ekf2.csv")
-                       if (d / f / n).is_file()]
+    ekf2_dir = next((f for f in filters if (d / f / "ekf2.csv").is_file()), None)      # the one _series reads
+    files = [TABLE] + [f"{f}/{n}" for f in filters for n in (COMPARE, "estimate.csv", "reference.csv")]
+    files += [f"{ekf2_dir}/ekf2.csv"] if ekf2_dir else []
     return {"kind": "replay-set", "source": TABLE, "files": files,
             "title": f"kfsitl replay: {log}, {len(filters)} filters against {ref_name}",
             "summary": set_tables(d, docs), "warnings": [], "figures": [f for f in figs if f is not None],
