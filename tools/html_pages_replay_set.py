@@ -202,7 +202,7 @@ def replay_set_context(d: Path) -> dict:
     series, ekf2 = _series(d, filters)
     ref_name = str(next(iter(docs.values())).get("reference"))
     absent = []
-    if ekf2 is None:
+    if ekf2 is None and ref_name != "ekf2":
         absent.append("no filter directory has ekf2.csv: the log has no EKF2 beside a ground truth, so no EKF2 lines")
     figs = [_error_lines("attitude-error", f"Attitude error of every filter against {ref_name}", series, ekf2,
                          ref_name, EULER, [(n, (lambda e, k=k: e[:, k])) for k, n in enumerate(("roll", "pitch",

@@ -33,5 +33,6 @@ def add_report_parser(sub) -> None:
     r = sub.add_parser("report", help="regenerate report.html of a run, replay or campaign directory",
                        description="Write DIR/report.html again from the files of a run, replay or campaign "
                                    "directory alone (no re-run): a single offline page with its figures embedded.")
-    r.add_argument("dir", metavar="DIR", help="the output directory of kfsitl run, replay or campaign")
+    r.add_argument("dir", metavar="DIR", help="the output directory of kfsitl run, replay (also --filter all's) or "
+                                              "campaign")
     r.add_argument("--quiet", action="store_true", help="print nothing but errors")
