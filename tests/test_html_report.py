@@ -342,9 +342,10 @@ def shown_in_files(browser) -> dict:
 
 
 def set_filters() -> list:
-    from firmware_sim.estimator_task import FILTERS
+    """The filters `replay --filter all` replays: every name but the aliases (ukfm runs ukf)."""
+    from firmware_sim.estimator_task import FILTER_ALIASES, FILTERS
 
-    return sorted(FILTERS)
+    return sorted(set(FILTERS) - set(FILTER_ALIASES))
 
 
 def test_replay_set_page_in_a_browser(browser, replay_set_dir, tmp_path):
