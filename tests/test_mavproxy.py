@@ -22,6 +22,7 @@ from pathlib import Path
 import pytest
 
 from firmware_sim.mav_params import specs_for
+from links.atomic_file import stale_temp_files
 
 pytest.importorskip("MAVProxy", reason="MAVProxy is a dev dependency (pip install -e .[dev])")
 MAVPROXY = Path(sys.executable).with_name("mavproxy.py")
@@ -64,9 +65,12 @@ def test_mavproxy_connects_without_a_warning_line(tmp_path):
     gcs = None
     lines: list[str] = []
     try:
-        tlog = out / "telemetry.tlog"
         deadline = time.monotonic() + 120          # start-up may include a first-use compile
-        while not (tlog.exists() and tlog.stat().st_size > 0):
+
+        def sending() -> bool:                     # the tlog streams under its temporary name until the end
+            return out.is_dir() and any(p.stat().st_size > 0 for p in stale_temp_files(out, "telemetry.tlog"))
+
+        while not sending():
             assert vehicle.poll() is None, vehicle.communicate()[1]
             assert time.monotonic() < deadline, "the vehicle sent nothing"
             time.sleep(0.1)

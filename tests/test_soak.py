@@ -6,6 +6,8 @@ counts after the first 30 s and the p99 windows are the first and last 20 % (24 
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -16,7 +18,8 @@ from tools import soak
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
 def test_two_minute_soak_meets_every_criterion(dtype):
-    """Every criterion on 2 simulated minutes; the p99 drift on up to 4 runs of the same flight.
+    """Every criterion on 2 simulated minutes; with ``KFSITL_BENCH=1`` also the p99 drift, on up to 4 runs of
+    the same flight (host time is a benchmark's figure: `make soak` judges it on the hour).
 
     At ~30× real time a 24 s window is under a second of host time, so one burst of another process on this
     shared 2-core host moves a window's p99 by 30 % or more. The drift passes when one run passes it, or when
@@ -40,6 +43,8 @@ def test_two_minute_soak_meets_every_criterion(dtype):
     assert r["memory"]["net_mb"] <= 5.0
     rated = {k for k, v in r["p99_us"].items() if v["runs_first"] >= soak.MIN_RUNS_PER_S * v["seconds_first"]}
     assert rated == {"drivers", "estimator", "telemetry"}
+    if not os.environ.get("KFSITL_BENCH"):    # host time: a benchmark's to judge (make soak), not CI's shared host
+        return
     attempts = [r]
     while not _p99_ok(attempts, rated)[0] and len(attempts) < 4:
         attempts.append(soak.soak_one(load_scenario("soak"), dtype, 2.0, seed=1))
